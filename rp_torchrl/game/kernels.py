@@ -1,0 +1,84 @@
+"""Grid dynamics, cell features and rewards of the gathering game, as batched tensors.
+
+Conventions (SPEC.md): cell ``c = row * size + col``; joint state ``s = x * C + y`` with
+``C = size**2``; actions 0 up, 1 left, 2 down, 3 right, 4 stay.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .spec import ACTION_DELTAS, NUM_ACTIONS, GameSpec, check_theta
+
+
+def _move(size: int, cell: int, delta: tuple[int, int]) -> int:
+    """Cell reached from ``cell`` by ``delta``; a move off the grid leaves the agent in place."""
+    row, col = divmod(cell, size)
+    r, c = row + delta[0], col + delta[1]
+    if 0 <= r < size and 0 <= c < size:
+        return r * size + c
+    return cell
+
+
+def single_agent_kernel(spec: GameSpec, dtype=torch.float64, device=None) -> torch.Tensor:
+    """The single-agent kernel ``P[a, c, c']`` of SPEC.md, shape (5, C, C).
+
+    ``P[a, c, .] = q * e_{move(c, a)} + (1 - q) / 4 * sum_{d in 4 directions} e_{move(c, d)}``
+    with ``q = move_success``: the intended move happens with probability q, otherwise the
+    agent lands on one of its four neighbours uniformly, and mass of any off-grid move stays
+    on ``c``.
+    """
+    n, C = spec.size, spec.num_cells
+    q = spec.move_success
+    slip = (1.0 - q) / 4.0
+    P = torch.zeros(NUM_ACTIONS, C, C, dtype=torch.float64)
+    for a, delta in enumerate(ACTION_DELTAS):
+        for c in range(C):
+            P[a, c, _move(n, c, delta)] += q
+            for d in ACTION_DELTAS[:4]:
+                P[a, c, _move(n, c, d)] += slip
+    return P.to(dtype=dtype, device=device)
+
+
+def cell_features(spec: GameSpec, dtype=torch.float64, device=None) -> torch.Tensor:
+    """Features ``phi(c) = ([c == fruit_1], [c == fruit_2])`` of every cell, shape (C, 2)."""
+    phi = torch.zeros(spec.num_cells, 2, dtype=dtype, device=device)
+    phi[spec.fruit_cells[0], 0] = 1.0
+    phi[spec.fruit_cells[1], 1] = 1.0
+    return phi
+
+
+def manhattan_distances(spec: GameSpec, device=None) -> torch.Tensor:
+    """``|x - y|_1`` between every pair of cells, shape (C, C), int64."""
+    cells = torch.arange(spec.num_cells, device=device)
+    row, col = cells // spec.size, cells % spec.size
+    return (row[:, None] - row[None, :]).abs() + (col[:, None] - col[None, :]).abs()
+
+
+def partner_reward(theta: torch.Tensor, spec: GameSpec) -> torch.Tensor:
+    """Agent x's reward ``R^x(c) = theta . phi(c)`` for every cell, shape (..., C)."""
+    theta = check_theta(theta)
+    return theta @ cell_features(spec, theta.dtype, theta.device).T
+
+
+def joint_reward(theta: torch.Tensor, spec: GameSpec) -> torch.Tensor:
+    """Agent y's reward on the joint state, shape (..., C, C) indexed ``[x, y]``.
+
+    ``R(x, y) = theta . phi(y) - collision_cost [y == x] - proximity_cost [|y - x|_1 == 1]``,
+    plus ``theta . phi(x)`` when ``spec.partner_reward`` (the team's total).
+    """
+    theta = check_theta(theta)
+    fruit = partner_reward(theta, spec)  # (..., C)
+    dist = manhattan_distances(spec, theta.device)
+    penalty = spec.collision_cost * (dist == 0).to(theta.dtype) + spec.proximity_cost * (dist == 1).to(theta.dtype)
+    R = fruit[..., None, :] - penalty  # y's own fruit, minus the cost of being near x
+    if spec.partner_reward:
+        R = R + fruit[..., :, None]
+    return R
+
+
+def start_distribution(spec: GameSpec, batch_shape=(), dtype=torch.float64, device=None) -> torch.Tensor:
+    """The initial joint-state distribution D_0 (x at ``start_x``, y at ``start_y`` surely), (..., S)."""
+    d0 = torch.zeros(*batch_shape, spec.num_states, dtype=dtype, device=device)
+    d0[..., spec.start_state] = 1.0
+    return d0

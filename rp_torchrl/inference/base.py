@@ -1,0 +1,172 @@
+"""One interface for every way of estimating the partner's type theta from what y observes.
+
+A :class:`TypeInference` module is stateless: the state of its estimates (one per batch
+element) lives in a TensorDict that the module creates and updates, so one instance serves
+both paths that use it:
+
+* the :class:`~rp_torchrl.envs.ThetaTransform` on :class:`~rp_torchrl.envs.GatheringEnv`
+  (state in the transform's buffers, fed step by step during ``env.rollout`` or a collector);
+* standalone, on batches of x trajectories (:meth:`TypeInference.infer`, or episode by episode
+  with :meth:`observe_episode` / :meth:`end_episode`), as the exact evaluator does.
+
+Life cycle of one batch element: ``new_partner`` (back to the prior, theta_1), then for every
+episode ``start_episode``, ``observe`` for each step t = 0..T-1 (x's cell x_t and the action
+a_t it took there), ``end_episode`` (the between-episodes update). ``estimate`` gives theta_t at
+any point; modules whose ``update_every == "step"`` change it after every observed step.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from ..game.spec import NUM_ACTIONS, GameSpec, check_theta
+
+UPDATE_MODES = ("episode", "step")
+
+
+def check_trajectories(x_cells: torch.Tensor, x_actions: torch.Tensor | None, num_cells: int) -> None:
+    """Refuse trajectories of mismatched shapes or with cells / actions out of range."""
+    if x_actions is not None and x_cells.shape != x_actions.shape:
+        raise ValueError(f"x_cells and x_actions must have the same shape; got {tuple(x_cells.shape)} and {tuple(x_actions.shape)}")
+    if x_cells.dtype.is_floating_point or (x_actions is not None and x_actions.dtype.is_floating_point):
+        raise ValueError("x_cells and x_actions must be integer tensors")
+    if x_cells.numel() and (x_cells.min() < 0 or x_cells.max() >= num_cells):
+        raise ValueError(f"x_cells must be cell indices in 0..{num_cells - 1}; got values in {x_cells.min().item()}..{x_cells.max().item()}")
+    if x_actions is not None and x_actions.numel() and (x_actions.min() < 0 or x_actions.max() >= NUM_ACTIONS):
+        raise ValueError(f"x_actions must be action ids in 0..{NUM_ACTIONS - 1}; got values in {x_actions.min().item()}..{x_actions.max().item()}")
+
+
+class TypeInference(nn.Module):
+    """Base class. Subclasses implement the state and its updates; see the module docstring."""
+
+    update_every: str = "episode"
+    posterior_size: int | None = None  # length of the posterior vector, for modules that have one
+
+    def __init__(self, spec: GameSpec | None = None):
+        super().__init__()
+        self.spec = spec if spec is not None else GameSpec()
+
+    # --- state -------------------------------------------------------------
+    def init_state(self, batch_size: int, device=None) -> TensorDict:
+        """A fresh state for ``batch_size`` partners, each at the prior."""
+        raise NotImplementedError
+
+    def new_partner(self, state: TensorDict, mask: torch.Tensor, true_theta: torch.Tensor | None = None) -> TensorDict:
+        """Masked elements face a new partner: back to the prior. ``true_theta`` is offered for
+        the oracle; every other module ignores it."""
+        fresh = self.init_state(state.batch_size[0], state.device)
+        state[mask] = fresh[mask]
+        return state
+
+    def start_episode(self, state: TensorDict, mask: torch.Tensor) -> TensorDict:
+        """Masked elements begin an episode: clear per-episode accumulators (default: none)."""
+        return state
+
+    def observe(self, state: TensorDict, t: torch.Tensor, x_cell: torch.Tensor, x_action: torch.Tensor,
+                mask: torch.Tensor | None = None) -> TensorDict:
+        """Record step ``t`` (0-based within the episode, (N,)): x was at ``x_cell`` and took ``x_action``."""
+        return state
+
+    def end_episode(self, state: TensorDict, mask: torch.Tensor) -> TensorDict:
+        """The between-episodes update for the masked elements (default: none)."""
+        return state
+
+    def estimate(self, state: TensorDict) -> torch.Tensor:
+        """theta_t, (N, 2) float64."""
+        raise NotImplementedError
+
+    def posterior(self, state: TensorDict) -> torch.Tensor | None:
+        """Posterior weights over the module's grid, (N, posterior_size), or None."""
+        return None
+
+    # --- whole episodes ------------------------------------------------------
+    def observe_episode(self, state: TensorDict, x_cells: torch.Tensor, x_actions: torch.Tensor) -> TensorDict:
+        """Record one whole episode per element (N, T). Subclasses vectorise this; the default
+        is exactly the step-by-step path of the transform."""
+        N, T = x_cells.shape
+        for t in range(T):
+            step = torch.full((N,), t, dtype=torch.long, device=x_cells.device)
+            state = self.observe(state, step, x_cells[:, t], x_actions[:, t])
+        return state
+
+    @torch.no_grad()
+    def infer(self, x_cells: torch.Tensor, x_actions: torch.Tensor, true_theta: torch.Tensor | None = None) -> torch.Tensor:
+        """Standalone path: estimates before each of E episodes and after the last, (N, E + 1, 2).
+
+        ``x_cells`` and ``x_actions`` are (N, E, T): x's cell at each step and the action it took.
+        """
+        if x_cells.ndim != 3:
+            raise ValueError(f"x_cells must have shape (N, E, T); got {tuple(x_cells.shape)}")
+        check_trajectories(x_cells, x_actions, self.spec.num_cells)
+        N, E, _ = x_cells.shape
+        everyone = torch.ones(N, dtype=torch.bool, device=x_cells.device)
+        state = self.new_partner(self.init_state(N, x_cells.device), everyone, true_theta)
+        out = [self.estimate(state)]
+        for e in range(E):
+            state = self.start_episode(state, everyone)
+            state = self.observe_episode(state, x_cells[:, e], x_actions[:, e])
+            state = self.end_episode(state, everyone)
+            out.append(self.estimate(state))
+        return torch.stack(out, 1)
+
+
+class OracleInference(TypeInference):
+    """Emits the true type (the reference: what perfect inference would give)."""
+
+    def init_state(self, batch_size, device=None):
+        return TensorDict(theta=torch.zeros(batch_size, 2, dtype=torch.float64, device=device), batch_size=[batch_size])
+
+    def new_partner(self, state, mask, true_theta=None):
+        if true_theta is None:
+            raise ValueError("OracleInference needs the true theta of every new partner (true_theta=None was given)")
+        state["theta"][mask] = check_theta(true_theta, "true_theta").to(state["theta"])[mask]
+        return state
+
+    def estimate(self, state):
+        return state["theta"].clone()
+
+
+class FixedInference(TypeInference):
+    """Emits a constant theta (e.g. (0, 0), the prior of MCE-IRL, or a chosen type)."""
+
+    def __init__(self, spec: GameSpec | None = None, theta=(0.0, 0.0)):
+        super().__init__(spec)
+        self.register_buffer("theta", check_theta(torch.as_tensor(theta, dtype=torch.float64), "inference.theta").reshape(2))
+
+    def init_state(self, batch_size, device=None):
+        return TensorDict(batch_size=[batch_size], device=device)
+
+    def new_partner(self, state, mask, true_theta=None):
+        return state
+
+    def estimate(self, state):
+        return self.theta.to(state.device if state.device is not None else self.theta.device).expand(state.batch_size[0], 2).clone()
+
+
+class RandomInference(TypeInference):
+    """Draws one theta per partner from a sampler (uniform on Theta by default) and keeps it.
+
+    With a best-response policy this is the Rand baseline of SPEC.md: a type drawn uniformly
+    per run, acted on throughout.
+    """
+
+    def __init__(self, spec: GameSpec | None = None, sampler=None, seed: int = 0):
+        super().__init__(spec)
+        from ..envs.samplers import UniformTheta
+
+        self.sampler = sampler if sampler is not None else UniformTheta()
+        self.generator = torch.Generator().manual_seed(int(seed))
+
+    def init_state(self, batch_size, device=None):
+        return TensorDict(theta=torch.zeros(batch_size, 2, dtype=torch.float64, device=device), batch_size=[batch_size])
+
+    def new_partner(self, state, mask, true_theta=None):
+        n = int(mask.sum())
+        if n:
+            state["theta"][mask] = self.sampler(n, self.generator).to(state["theta"])
+        return state
+
+    def estimate(self, state):
+        return state["theta"].clone()
