@@ -1,0 +1,50 @@
+"""One interface for every policy of agent y: ``psi(s, theta_t)``, as a TensorDict module.
+
+A policy reads the state (``x_cell``, ``y_cell``, or the one-hot ``observation_aug`` for a
+network) and the inferred type ``theta_t``, and writes ``action``; a config swaps one for
+another in the same pipeline (GatheringEnv -> ThetaTransform -> policy) with no other change.
+
+Every policy also exposes :meth:`TypeConditionedPolicy.action_table`, the stationary policy
+``s -> psi(s, theta)`` for given types as a (N, S) table of actions. The exact evaluator of the
+protocol (SPEC.md: theta_e is fixed within an episode) computes the expected total reward of an
+episode from that table, without sampling y's steps.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from ..game.spec import GameSpec
+
+
+class TypeConditionedPolicy(TensorDictModuleBase):
+    """Base class: subclasses implement :meth:`action_table` (and may override :meth:`actions`)."""
+
+    def __init__(self, spec: GameSpec | None = None, theta_key: str = "theta_t", action_key: str = "action"):
+        super().__init__()
+        self.spec = spec if spec is not None else GameSpec()
+        self.theta_key, self.action_key = theta_key, action_key
+        self.in_keys = ["x_cell", "y_cell", theta_key]
+        self.out_keys = [action_key]
+
+    def action_table(self, theta: torch.Tensor) -> torch.Tensor:
+        """The stationary policy ``s -> psi(s, theta)`` for each type, (N, S) int64, ``s = x * C + y``."""
+        raise NotImplementedError
+
+    def actions(self, state: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        """``psi(s, theta)`` for a batch of joint states (N,) and types (N, 2)."""
+        unique, inverse = torch.unique(theta, dim=0, return_inverse=True)
+        tables = self.action_table(unique)
+        return tables[inverse, state]
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        C = self.spec.num_cells
+        state = tensordict.get("x_cell") * C + tensordict.get("y_cell")
+        theta = tensordict.get(self.theta_key)
+        batch = state.shape
+        action = self.actions(state.reshape(-1), theta.reshape(-1, 2))
+        tensordict.set(self.action_key, action.reshape(batch))
+        return tensordict

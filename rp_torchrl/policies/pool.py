@@ -1,0 +1,52 @@
+"""AdaptPool: a pool of best responses over a grid of types, nearest-neighbour pick (SPEC.md)."""
+
+from __future__ import annotations
+
+import torch
+
+from ..game.spec import GameSpec, check_theta, grid_points_per_side, theta_grid
+from ..game.tables import best_responses, cached
+from .base import TypeConditionedPolicy
+
+
+def nearest_grid_index(theta: torch.Tensor, points: torch.Tensor, tie_tol: float = 1e-12) -> torch.Tensor:
+    """``argmin_k |theta - points[k]|_2`` per row; equidistant points (within ``tie_tol``) go to
+    the lowest index (SPEC.md: row-major, theta_1 outer, both ascending)."""
+    d = torch.cdist(theta.to(points.dtype).reshape(-1, 2), points)
+    near = d <= d.amin(-1, keepdim=True) + tie_tol
+    return near.to(torch.uint8).argmax(-1)  # first True
+
+
+class PoolPolicy(TypeConditionedPolicy):
+    """``psi(s, theta_t) = pi*_{theta_hat}(s)`` with ``theta_hat`` the pool's nearest point to theta_t.
+
+    ``points`` (K, 2) are the pool's types and ``tables`` (K, S) their best responses. A pool of
+    one point is a fixed policy (FixedMM, FixedBest).
+    """
+
+    def __init__(self, points: torch.Tensor, tables: torch.Tensor, spec: GameSpec | None = None, **keys):
+        super().__init__(spec, **keys)
+        points = check_theta(torch.as_tensor(points, dtype=torch.float64), "pool points").reshape(-1, 2)
+        if tables.shape != (len(points), self.spec.num_states):
+            raise ValueError(f"tables must have shape (K, S) = ({len(points)}, {self.spec.num_states}); got {tuple(tables.shape)}")
+        self.register_buffer("points", points)
+        self.register_buffer("tables", tables.long())
+
+    @classmethod
+    def from_grid(cls, eps: float, spec: GameSpec | None = None, cache_dir=None, **keys) -> "PoolPolicy":
+        """AdaptPool_eps: best responses on the grid Theta_eps (eps in (0, 2], dividing 2)."""
+        spec = spec if spec is not None else GameSpec()
+        grid_points_per_side(eps, "eps")  # clear error for an eps the grid cannot use
+        points = theta_grid(eps)
+        tables = cached("best_responses", (spec.to_dict(), points), lambda: best_responses(points, spec).policy, cache_dir)
+        return cls(points, tables, spec, **keys)
+
+    def pick(self, theta: torch.Tensor) -> torch.Tensor:
+        """Index of the pool policy used for each type (N,)."""
+        return nearest_grid_index(theta.to(self.points.device), self.points)
+
+    def action_table(self, theta):
+        return self.tables[self.pick(theta)]
+
+    def actions(self, state, theta):
+        return self.tables[self.pick(theta), state]
