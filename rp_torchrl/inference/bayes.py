@@ -1,0 +1,150 @@
+"""Exact Bayesian inference of theta over a grid (not in the paper: same observations, used better).
+
+Uniform prior over grid points theta^1..theta^K (Theta_0.1 by default). After observing x's
+(cell, action) pairs (x_t, a_t), the log posterior is, up to a constant::
+
+    log p(theta^k | data) = sum_t log pi^x_{theta^k}(a_t | x_t)
+
+with pi^x the soft-Bellman policy (SPEC.md). Only the actions carry information about theta:
+the moves ``x_{t+1} ~ P[a_t, x_t, .]`` do not depend on it. The table
+``log pi^x_{theta^k}(a | c) = (Q(c, a) - V(c)) / tau`` is computed once, exactly in log space
+(no log of an underflowed probability), laid out as (C * A, K) so that the update of a whole
+episode is one matmul of its (cell, action) counts.
+
+``update_every="episode"``: the estimate changes only in ``end_episode`` (counts of the episode,
+then one (N, C*A) @ (C*A, K) matmul); ``"step"``: it changes after every ``observe``.
+``emit="mean"``: the posterior mean; ``"map"``: the grid point of highest posterior (ties, within
+``MAP_TIE_TOL`` in log space: lowest grid index).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+
+from ..game.soft_bellman import soft_bellman_policy
+from ..game.spec import NUM_ACTIONS, GameSpec, check_theta, theta_grid
+from .base import UPDATE_MODES, TypeInference, check_trajectories
+
+EMIT_MODES = ("mean", "map")
+# Log-likelihoods are sums of up to ~10^5 terms of size ~1: summing them in another order (step
+# by step or by counts) moves them by ~1e-11. A wider tolerance makes MAP ties independent of it.
+MAP_TIE_TOL = 1e-9
+
+
+def check_grid_points(points, name: str = "inference.grid_points") -> torch.Tensor:
+    """Validate explicit grid points: shape (K, 2), K >= 1, finite, every point inside Theta."""
+    points = torch.as_tensor(points, dtype=torch.float64)
+    if points.ndim != 2 or points.shape[0] < 1 or points.shape[1] != 2:
+        raise ValueError(f"{name} must have shape (K, 2) with K >= 1 (one type per row); got shape {tuple(points.shape)}")
+    return check_theta(points, name)
+
+
+def partner_log_policy(grid: torch.Tensor, spec: GameSpec) -> torch.Tensor:
+    """``log pi^x_theta(a | c) = (Q(c, a) - V(c)) / tau`` for every grid point, shape (K, C, A)."""
+    sol = soft_bellman_policy(grid, spec)
+    return (sol.q - sol.v[..., None]) / spec.tau
+
+
+class BayesInference(TypeInference):
+    """Posterior over a grid of types from x's observed actions; see the module docstring.
+
+    Args:
+        spec: the game.
+        grid_step: spacing of the default grid Theta_step (0.1: Theta_0.1, 441 points).
+        grid_points: explicit grid points (K, 2) inside Theta; overrides ``grid_step``.
+        update_every: "episode" or "step".
+        emit: "mean" (posterior mean) or "map" (highest-posterior grid point).
+
+    State (TensorDict, batch [N]): ``log_likelihood`` (N, K), the summed log-likelihood of the
+    data taken into account so far, and ``counts`` (N, C*A), the (cell, action) counts of the
+    episode in progress not yet taken into account (always zero with "step" updates).
+    """
+
+    def __init__(self, spec: GameSpec | None = None, grid_step: float = 0.1, grid_points=None,
+                 update_every: str = "episode", emit: str = "mean"):
+        super().__init__(spec)
+        if update_every not in UPDATE_MODES:
+            raise ValueError(f"inference.update_every must be one of {UPDATE_MODES}; got {update_every!r}")
+        if emit not in EMIT_MODES:
+            raise ValueError(f"inference.emit must be one of {EMIT_MODES}; got {emit!r}")
+        self.update_every, self.emit = update_every, emit
+        if grid_points is None:
+            grid = theta_grid(grid_step, name="inference.grid_step")
+        else:
+            grid = check_grid_points(grid_points)
+        self.posterior_size = grid.shape[0]
+        self.register_buffer("grid", grid)  # (K, 2)
+        log_pi = partner_log_policy(grid, self.spec)  # (K, C, A)
+        # row c * A + a: log-likelihood of "x took a in cell c" under every grid point
+        self.register_buffer("log_likelihood_table", log_pi.permute(1, 2, 0).reshape(-1, grid.shape[0]).contiguous())
+
+    def extra_repr(self) -> str:
+        return f"K={self.posterior_size}, update_every={self.update_every!r}, emit={self.emit!r}"
+
+    # --- state ---------------------------------------------------------------
+    def init_state(self, batch_size: int, device=None) -> TensorDict:
+        K, CA = self.posterior_size, self.log_likelihood_table.shape[0]
+        return TensorDict(log_likelihood=torch.zeros(batch_size, K, dtype=torch.float64, device=device),
+                          counts=torch.zeros(batch_size, CA, dtype=torch.float64, device=device),
+                          batch_size=[batch_size], device=device)
+
+    def start_episode(self, state: TensorDict, mask: torch.Tensor) -> TensorDict:
+        state["counts"][mask] = 0.0
+        return state
+
+    def _pair_index(self, x_cells: torch.Tensor, x_actions: torch.Tensor) -> torch.Tensor:
+        """Row ``c * A + a`` of the log-likelihood table for each observed (cell, action)."""
+        return x_cells.long() * NUM_ACTIONS + x_actions.long()
+
+    def observe(self, state: TensorDict, t: torch.Tensor, x_cell: torch.Tensor, x_action: torch.Tensor,
+                mask: torch.Tensor | None = None) -> TensorDict:
+        """Take in one step: ``log_likelihood += log pi(a_t | x_t)`` now ("step") or at episode end."""
+        check_trajectories(x_cell, x_action, self.spec.num_cells)
+        log_lik = state["log_likelihood"]
+        pair = self._pair_index(x_cell, x_action).to(log_lik.device)
+        weight = torch.ones(pair.shape[0], dtype=torch.float64, device=log_lik.device)
+        if mask is not None:
+            weight = weight * mask.reshape(-1).to(weight)
+        if self.update_every == "step":
+            log_lik += weight[:, None] * self.log_likelihood_table.to(log_lik.device)[pair]
+        else:
+            state["counts"].scatter_add_(1, pair[:, None], weight[:, None])
+        return state
+
+    def observe_episode(self, state: TensorDict, x_cells: torch.Tensor, x_actions: torch.Tensor) -> TensorDict:
+        """A whole episode per row (N, T): count its (cell, action) pairs; "step" mode applies them now."""
+        check_trajectories(x_cells, x_actions, self.spec.num_cells)
+        if x_cells.ndim != 2 or x_cells.shape[0] != state.batch_size[0]:
+            raise ValueError(f"x_cells must have shape (N, T) with N = {state.batch_size[0]}; got {tuple(x_cells.shape)}")
+        counts = state["counts"]
+        pair = self._pair_index(x_cells, x_actions).to(counts.device)
+        counts.scatter_add_(1, pair, torch.ones(pair.shape, dtype=counts.dtype, device=counts.device))
+        if self.update_every == "step":
+            self._apply_counts(state, torch.ones(state.batch_size[0], dtype=torch.bool, device=counts.device))
+        return state
+
+    def _apply_counts(self, state: TensorDict, mask: torch.Tensor) -> None:
+        """``log_likelihood += counts @ log_likelihood_table`` for the masked rows; counts back to 0."""
+        rows = mask.reshape(-1).nonzero()[:, 0]
+        if len(rows):
+            counts = state["counts"][rows]
+            state["log_likelihood"][rows] += counts @ self.log_likelihood_table.to(counts.device)
+            state["counts"][rows] = 0.0
+
+    def end_episode(self, state: TensorDict, mask: torch.Tensor) -> TensorDict:
+        self._apply_counts(state, mask)
+        return state
+
+    # --- outputs -------------------------------------------------------------
+    def posterior(self, state: TensorDict) -> torch.Tensor:
+        """Normalised posterior weights over the grid, (N, K): ``softmax(log_likelihood)`` (uniform prior)."""
+        return torch.softmax(state["log_likelihood"], dim=-1)
+
+    def estimate(self, state: TensorDict) -> torch.Tensor:
+        grid = self.grid.to(state["log_likelihood"].device)
+        if self.emit == "mean":
+            return self.posterior(state) @ grid
+        log_lik = state["log_likelihood"]
+        near_best = log_lik >= log_lik.amax(-1, keepdim=True) - MAP_TIE_TOL
+        return grid[near_best.to(torch.uint8).argmax(-1)]  # argmax returns the first (lowest) index
