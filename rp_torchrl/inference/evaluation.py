@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 
 from ..game.kernels import single_agent_kernel
@@ -54,14 +56,16 @@ def partner_policy_distance(theta: torch.Tensor, theta_true: torch.Tensor, spec:
 @torch.no_grad()
 def simulate_inference(modules: dict[str, TypeInference], theta_true: torch.Tensor, episodes: int,
                        spec: GameSpec, generator: torch.Generator | None = None,
-                       rows_per_chunk: int = 20_000) -> dict[str, torch.Tensor]:
+                       rows_per_chunk: int = 20_000,
+                       progress: Callable[[int], None] | None = None) -> dict[str, torch.Tensor]:
     """Run each module on the same sampled episodes of x; estimates before every episode and after the last.
 
     ``theta_true`` (N, 2): one partner per row (repeat a type for several runs). For every
     episode e = 1..E, x's episode is drawn from its soft-Bellman policy; each module sees it
     through ``start_episode`` / ``observe_episode`` / ``end_episode``, as the transform would.
     Episodes are sampled several at a time (up to ``rows_per_chunk`` episodes of all rows
-    together), because the cost of one sampling step is mostly fixed overhead.
+    together), because the cost of one sampling step is mostly fixed overhead for small N.
+    ``progress(e)`` is called after each episode e.
 
     Returns ``{name: (N, E + 1, 2)}``; index e - 1 is theta_e, the estimate used in episode e.
     """
@@ -83,5 +87,7 @@ def simulate_inference(modules: dict[str, TypeInference], theta_true: torch.Tens
                 state = m.observe_episode(state, x_cells[:, j], x_actions[:, j])
                 states[name] = m.end_episode(state, everyone)
                 out[name].append(m.estimate(states[name]))
+            if progress is not None:
+                progress(done + j + 1)
         done += n_ep
     return {name: torch.stack(v, 1) for name, v in out.items()}
