@@ -189,6 +189,15 @@ class GatheringEnv(EnvBase):
         out.set("truncated", truncated)
         return out
 
+    def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
+        """Uniformly random actions of y, drawn from the env's own generator (so that a seeded
+        env gives the same rollouts under the random policy too)."""
+        action = torch.randint(NUM_ACTIONS, self.batch_size, generator=self._rng, device=self.device)
+        if tensordict is None:
+            tensordict = TensorDict(batch_size=self.batch_size, device=self.device)
+        tensordict.set("action", action)
+        return tensordict
+
     def _set_seed(self, seed: int | None) -> None:
         self._rng = torch.Generator(device=self.device)
         if seed is None:

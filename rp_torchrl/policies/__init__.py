@@ -1,6 +1,8 @@
 """Agent y's policies, one TensorDict-module interface: read the state and theta_t, write the action."""
 
 from .base import TypeConditionedPolicy
+from .baselines import BestResponsePolicy, FixedChoice, fixed_candidate, fixed_policy, j_regret_table
 from .pool import PoolPolicy, nearest_grid_index
 
-__all__ = ["PoolPolicy", "TypeConditionedPolicy", "nearest_grid_index"]
+__all__ = ["BestResponsePolicy", "FixedChoice", "PoolPolicy", "TypeConditionedPolicy", "fixed_candidate",
+           "fixed_policy", "j_regret_table", "nearest_grid_index"]

@@ -1,0 +1,99 @@
+"""The reference and the non-adaptive baselines of SPEC.md.
+
+* Oracle / Rand: :class:`BestResponsePolicy`, the exact best response to whatever theta it is
+  given. With the oracle inference (true theta) it is the Oracle; with a theta drawn uniformly
+  per run (``RandomInference``) it is Rand.
+* FixedMM / FixedBest: one best response, chosen among the candidates {pi*_theta : theta in
+  Theta_0.1} by its worst-case or mean regret in J over the types Theta_0.1
+  (:func:`fixed_candidate`), played as a one-point :class:`PoolPolicy` whatever theta_t says.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..game.spec import GameSpec, check_theta, theta_grid
+from ..game.tables import best_responses, cached, pick_min, regret_table, value_table
+from .base import TypeConditionedPolicy
+from .pool import PoolPolicy
+
+CRITERIA = ("minimax", "mean")
+
+
+class BestResponsePolicy(TypeConditionedPolicy):
+    """``psi(s, theta) = pi*_theta(s)``, solved exactly on demand and memoised per theta."""
+
+    def __init__(self, spec: GameSpec | None = None, max_cached: int = 100_000, **keys):
+        super().__init__(spec, **keys)
+        self._tables: dict[bytes, torch.Tensor] = {}
+        self.max_cached = max_cached
+
+    def action_table(self, theta):
+        theta = check_theta(theta).to(torch.float64).reshape(-1, 2).cpu()
+        keys = [row.numpy().tobytes() for row in theta]
+        missing = [i for i, k in enumerate(keys) if k not in self._tables]
+        if missing:
+            solved = best_responses(theta[missing], self.spec).policy
+            if len(self._tables) + len(missing) > self.max_cached:
+                self._tables.clear()
+            for i, table in zip(missing, solved):
+                self._tables[keys[i]] = table
+        return torch.stack([self._tables[k] for k in keys])
+
+
+@dataclass
+class FixedChoice:
+    """The outcome of choosing a fixed policy: which candidate and the regret table behind it."""
+
+    index: int
+    theta: torch.Tensor  # (2,) the candidate's type
+    table: torch.Tensor  # (S,) its best response
+    regret: torch.Tensor  # (K, P) J-regret of every candidate at every type
+    criterion: str
+
+    @property
+    def worst_regret(self) -> float:
+        return float(self.regret[:, self.index].max())
+
+    @property
+    def mean_regret(self) -> float:
+        return float(self.regret[:, self.index].mean())
+
+
+def j_regret_table(candidates: torch.Tensor, types: torch.Tensor, spec: GameSpec, cache_dir=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Best responses of the candidates and ``regret[k, p] = J_k(pi*_k) - J_k(pi*_p)`` over the types."""
+    cand = cached("best_responses", (spec.to_dict(), candidates), lambda: best_responses(candidates, spec).policy, cache_dir)
+
+    def compute():
+        optimal = best_responses(types, spec).v[:, spec.start_state]
+        return regret_table(value_table(cand, types, spec, "J"), optimal)
+
+    regret = cached("j_regret", (spec.to_dict(), candidates, types), compute, cache_dir)
+    return cand, regret
+
+
+def fixed_candidate(criterion: str, spec: GameSpec | None = None, candidate_step: float = 0.1, type_step: float = 0.1,
+                    cache_dir=None) -> FixedChoice:
+    """FixedMM (``criterion="minimax"``: least worst-case regret) or FixedBest (``"mean"``: least
+    mean regret), over the candidates Theta_candidate_step and the types Theta_type_step.
+    Scores within 1e-9 of the best tie and the lowest grid index wins (SPEC.md)."""
+    if criterion not in CRITERIA:
+        raise ValueError(f"criterion must be one of {CRITERIA}; got {criterion!r}")
+    spec = spec if spec is not None else GameSpec()
+    candidates, types = theta_grid(candidate_step, name="candidate_step"), theta_grid(type_step, name="type_step")
+    tables, regret = j_regret_table(candidates, types, spec, cache_dir)
+    scores = regret.amax(0) if criterion == "minimax" else regret.mean(0)
+    k = pick_min(scores)
+    return FixedChoice(k, candidates[k], tables[k], regret, criterion)
+
+
+def fixed_policy(criterion: str, spec: GameSpec | None = None, candidate_step: float = 0.1, type_step: float = 0.1,
+                 cache_dir=None, **keys) -> PoolPolicy:
+    """FixedMM / FixedBest as a policy: a one-point pool that ignores theta_t."""
+    spec = spec if spec is not None else GameSpec()
+    choice = fixed_candidate(criterion, spec, candidate_step, type_step, cache_dir)
+    policy = PoolPolicy(choice.theta[None], choice.table[None], spec, **keys)
+    policy.choice = choice
+    return policy
