@@ -29,9 +29,25 @@ class TypeConditionedPolicy(TensorDictModuleBase):
         self.in_keys = ["x_cell", "y_cell", theta_key]
         self.out_keys = [action_key]
 
+    #: (P, S) tables of a policy that always plays one of finitely many stationary policies
+    #: (a pool, a fixed policy); None otherwise. The exact evaluator then needs G only per
+    #: (type, candidate) pair.
+    candidate_tables: torch.Tensor | None = None
+
     def action_table(self, theta: torch.Tensor) -> torch.Tensor:
         """The stationary policy ``s -> psi(s, theta)`` for each type, (N, S) int64, ``s = x * C + y``."""
         raise NotImplementedError
+
+    def episode_tables(self, inferred: TensorDictBase) -> torch.Tensor:
+        """The stationary policy played for a whole episode, given what inference emits at its
+        start (``theta_t``, and ``theta_posterior`` for modules that have one), (N, S)."""
+        if self.candidate_tables is not None:
+            return self.candidate_tables[self.choose(inferred)]
+        return self.action_table(inferred.get(self.theta_key))
+
+    def choose(self, inferred: TensorDictBase) -> torch.Tensor:
+        """Index into ``candidate_tables`` for each row (finite-candidate policies only)."""
+        raise NotImplementedError(f"{type(self).__name__} has no finite set of candidate policies")
 
     def actions(self, state: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
         """``psi(s, theta)`` for a batch of joint states (N,) and types (N, 2)."""

@@ -41,6 +41,13 @@ class PoolPolicy(TypeConditionedPolicy):
         tables = cached("best_responses", (spec.to_dict(), points), lambda: best_responses(points, spec).policy, cache_dir)
         return cls(points, tables, spec, **keys)
 
+    @property
+    def candidate_tables(self) -> torch.Tensor:
+        return self.tables
+
+    def choose(self, inferred):
+        return self.pick(inferred.get(self.theta_key))
+
     def pick(self, theta: torch.Tensor) -> torch.Tensor:
         """Index of the pool policy used for each type (N,)."""
         return nearest_grid_index(theta.to(self.points.device), self.points)

@@ -1,0 +1,4 @@
+defaults:
+  - adaptpool
+  - _self_
+eps: 0.25

@@ -1,0 +1,6 @@
+# The paper's protocol: 441 test types (Theta_0.1) x 10 runs x 1000 episodes.
+_target_: rp_torchrl.evaluation.EvalConfig
+type_step: 0.1
+runs: 10
+episodes: 1000
+mode: exact      # exact | rollout

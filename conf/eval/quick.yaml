@@ -1,0 +1,6 @@
+# A small protocol for a first look (about a minute here): 25 types (Theta_0.5) x 4 runs x 100 episodes.
+_target_: rp_torchrl.evaluation.EvalConfig
+type_step: 0.5
+runs: 4
+episodes: 100
+mode: exact

@@ -1,0 +1,2 @@
+# The true type (perfect inference).
+_target_: rp_torchrl.inference.OracleInference

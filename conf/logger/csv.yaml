@@ -1,0 +1,2 @@
+# TorchRL's CSVLogger; files go to <run folder>/tensorboard.
+backend: csv

@@ -1,0 +1,2 @@
+# TorchRL's TensorboardLogger; events go to <run folder>/tensorboard.
+backend: tensorboard

@@ -1,0 +1,80 @@
+"""Figures of the protocol: the paper's Figure 3 (curves over episodes) and its heat maps (Fig. 4)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only: runs on machines without a display
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .results import ProtocolResults  # noqa: E402
+
+
+def _episode_axis(ax, episodes: int) -> None:
+    if episodes >= 20:
+        ax.set_xscale("log")
+    ax.set_xlabel("episode")
+    ax.grid(alpha=0.3)
+
+
+def curve_figure(runs: dict[str, ProtocolResults], what: str = "total_reward"):
+    """Worst-case and average of ``what`` (total_reward, regret, inference_error) per episode,
+    one line per algorithm: the paper's Figure 3 (a), (b) and (c)."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+    for name, res in runs.items():
+        curves = res.curves()
+        x = np.arange(1, res.episodes + 1)
+        for ax, stat in zip(axes, ("worst", "avg")):
+            ax.plot(x, curves[f"{what}_{stat}"], label=name)
+    for ax, stat in zip(axes, ("worst case over types", "average over types")):
+        _episode_axis(ax, max(r.episodes for r in runs.values()))
+        ax.set_title(f"{what.replace('_', ' ')}: {stat}")
+    axes[0].legend(fontsize=8)
+    return fig
+
+
+def heatmap_figure(runs: dict[str, ProtocolResults], what: str = "total_reward", episode: int | None = None):
+    """Heat maps over theta_test (theta_1 down, theta_2 across) at one episode (default: the last),
+    of the run-mean total reward, regret or inference error."""
+    names = list(runs)
+    fig, axes = plt.subplots(1, len(names), figsize=(3.6 * len(names), 3.4), constrained_layout=True, squeeze=False)
+    values = {}
+    for name, res in runs.items():
+        e = (episode or res.episodes) - 1
+        data = {"total_reward": res.totals, "regret": res.regret, "inference_error": res.inference_error}[what]
+        values[name] = data[:, :, e].mean(1).numpy()
+    vmin, vmax = min(v.min() for v in values.values()), max(v.max() for v in values.values())
+    for ax, name in zip(axes[0], names):
+        res = runs[name]
+        n = int(round(len(res.types) ** 0.5))
+        lo, hi = float(res.types.min()), float(res.types.max())
+        im = ax.imshow(values[name].reshape(n, n), origin="lower", extent=(lo, hi, lo, hi), vmin=vmin, vmax=vmax,
+                       cmap="viridis" if what == "total_reward" else "magma_r")
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel(r"$\theta_2$")
+        ax.set_ylabel(r"$\theta_1$")
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.85, label=what.replace("_", " "))
+    return fig
+
+
+def save_run_figures(res: ProtocolResults, folder: str | Path, name: str = "run") -> dict[str, Path]:
+    """The figures of one run, as PNG files in ``folder``; returns {figure name: path}."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    made = {}
+    for key, fig in [
+        ("total_reward", curve_figure({name: res}, "total_reward")),
+        ("regret", curve_figure({name: res}, "regret")),
+        ("inference_error", curve_figure({name: res}, "inference_error")),
+        ("heatmap_total_reward", heatmap_figure({name: res}, "total_reward")),
+        ("heatmap_regret", heatmap_figure({name: res}, "regret")),
+        ("heatmap_inference_error", heatmap_figure({name: res}, "inference_error")),
+    ]:
+        path = folder / f"{key}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        made[key] = path
+    return made

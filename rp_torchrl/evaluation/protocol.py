@@ -1,0 +1,164 @@
+"""The paper's test phase (SPEC.md, "Evaluation protocol"), in two modes that must agree.
+
+For each test type theta_test of a grid (Theta_0.1: 441), R independent runs of E episodes
+with a fresh partner of that type; the inference module starts at its prior and updates as the
+episodes go; in episode e agent y plays ``s -> psi(s, theta_e)``.
+
+* ``exact``: x's episodes are sampled (x ignores y), the inference module consumes them
+  standalone, and the total reward of episode e is its expectation given theta_e,
+  ``G_{theta_test}(psi(., theta_e))``, computed exactly (SPEC.md allows this).
+* ``rollout``: every step is sampled through the TorchRL pipeline: GatheringEnv, the
+  ThetaTransform fed by the inference module, the policy module.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from tensordict import TensorDict
+from torchrl.envs import TransformedEnv
+
+from ..envs.gathering import GatheringEnv
+from ..envs.transforms import ThetaTransform
+from ..game.mdp import gathering_mdp
+from ..game.sampling import sample_partner_episode
+from ..game.soft_bellman import soft_bellman_policy
+from ..game.solvers import episode_return
+from ..game.spec import GameSpec, grid_points_per_side, theta_grid
+from ..game.tables import best_responses
+from ..inference.base import TypeInference
+from ..policies.base import TypeConditionedPolicy
+from .results import ProtocolResults
+from .returns import ExpectedReturns
+
+MODES = ("exact", "rollout")
+
+
+@dataclass
+class EvalConfig:
+    """Size of the protocol: test types Theta_type_step, ``runs`` x ``episodes`` each."""
+
+    type_step: float = 0.1
+    runs: int = 10
+    episodes: int = 1000
+    mode: str = "exact"
+
+    def __post_init__(self):
+        grid_points_per_side(self.type_step, "eval.type_step")
+        for name in ("runs", "episodes"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"eval.{name} must be an integer >= 1; got {value!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"eval.mode must be one of {MODES}; got {self.mode!r}")
+
+
+def check_compatible(mode: str, inference: TypeInference) -> None:
+    """The exact mode fixes theta_e for a whole episode (SPEC.md): it cannot replay an inference
+    module that changes its estimate after every step."""
+    if mode == "exact" and inference.update_every != "episode":
+        raise ValueError(f"eval.mode=exact needs an inference module that updates between episodes; "
+                         f"{type(inference).__name__} updates every {inference.update_every} (use eval.mode=rollout)")
+
+
+def _inferred(inference: TypeInference, state: TensorDict) -> TensorDict:
+    out = TensorDict(theta_t=inference.estimate(state), batch_size=state.batch_size)
+    if inference.posterior_size is not None:
+        out.set("theta_posterior", inference.posterior(state))
+    return out
+
+
+@torch.no_grad()
+def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: GameSpec, cfg: EvalConfig,
+                 seed: int = 0, device="cpu", progress: Callable[[int], None] | None = None,
+                 log: Callable[[dict, int], None] | None = None) -> ProtocolResults:
+    """Run the protocol; ``progress(e)`` after each episode, ``log(curves_at_e, e)`` likewise."""
+    check_compatible(cfg.mode, inference)
+    start = time.perf_counter()
+    types = theta_grid(cfg.type_step, device=device)
+    K, R, E, T = len(types), cfg.runs, cfg.episodes, spec.horizon
+    N = K * R
+    type_idx = torch.arange(K, device=device).repeat_interleave(R)  # row n = k * R + r
+    optimal = best_responses(types, spec)
+    mdps = gathering_mdp(types, spec)
+    optimal_G = episode_return(mdps, optimal.policy, T)
+    totals = torch.empty(N, E, dtype=torch.float64, device=device)
+    thetas = torch.empty(N, E, 2, dtype=torch.float64, device=device)
+    curves = _CurveLogger(optimal_G, types, K, R, log)
+
+    if cfg.mode == "exact":
+        generator = torch.Generator(device=device).manual_seed(seed)
+        partner = soft_bellman_policy(types, spec).policy[type_idx]
+        returns = ExpectedReturns(mdps, T)
+        everyone = torch.ones(N, dtype=torch.bool, device=device)
+        state = inference.new_partner(inference.init_state(N, device), everyone, types[type_idx])
+        last_theta, last_G = None, None
+        for e in range(E):
+            inferred = _inferred(inference, state)
+            theta_e = inferred["theta_t"].to(torch.float64)
+            G = torch.empty(N, dtype=torch.float64, device=device)
+            # rows whose estimate (and so policy) did not change keep their G
+            changed = torch.ones(N, dtype=torch.bool, device=device) if last_theta is None else (
+                (theta_e != last_theta).any(-1) | (inference.posterior_size is not None))
+            if not changed.all():
+                G[~changed] = last_G[~changed]
+            if changed.any():
+                rows = changed.nonzero()[:, 0]
+                sub = inferred[rows]
+                if policy.candidate_tables is not None:
+                    G[rows] = returns.of_candidates(type_idx[rows], policy.choose(sub), policy.candidate_tables)
+                else:
+                    G[rows] = returns.of_tables(type_idx[rows], policy.episode_tables(sub))
+            totals[:, e], thetas[:, e] = G, theta_e
+            last_theta, last_G = theta_e, G
+            x_cells, x_actions = sample_partner_episode(partner, spec, generator)
+            state = inference.start_episode(state, everyone)
+            state = inference.observe_episode(state, x_cells, x_actions)
+            state = inference.end_episode(state, everyone)
+            curves(totals, thetas, e)
+            if progress is not None:
+                progress(e + 1)
+    else:
+        env = TransformedEnv(GatheringEnv(spec, batch_size=N, theta=types[type_idx], seed=seed, device=device),
+                             ThetaTransform(inference))
+        td = env.reset()
+        for e in range(E):
+            thetas[:, e] = td["theta_t"].to(torch.float64)
+            total = torch.zeros(N, dtype=torch.float64, device=device)
+            for _ in range(T):
+                td = policy(td)
+                td, td_next = env.step_and_maybe_reset(td)
+                total += td["next", "reward"].reshape(N).to(torch.float64)
+                td = td_next
+            totals[:, e] = total
+            curves(totals, thetas, e)
+            if progress is not None:
+                progress(e + 1)
+
+    return ProtocolResults(types=types.cpu(), totals=totals.reshape(K, R, E).cpu(), thetas=thetas.reshape(K, R, E, 2).cpu(),
+                           optimal=optimal_G.cpu(), mode=cfg.mode, wall_time=time.perf_counter() - start)
+
+
+class _CurveLogger:
+    """Per-episode figures of the protocol, forwarded to a ``log(metrics, step)`` callback."""
+
+    def __init__(self, optimal, types, K, R, log):
+        self.optimal, self.types, self.K, self.R, self.log = optimal, types, K, R, log
+
+    def __call__(self, totals, thetas, e):
+        if self.log is None:
+            return
+        per_type = totals[:, e].reshape(self.K, self.R).mean(1)
+        regret = self.optimal - per_type
+        err = (thetas[:, e] - self.types.repeat_interleave(self.R, 0)).norm(dim=-1).reshape(self.K, self.R).mean(1)
+        self.log({
+            "eval/total_reward_avg": per_type.mean().item(),
+            "eval/total_reward_worst": per_type.min().item(),
+            "eval/regret_avg": regret.mean().item(),
+            "eval/regret_worst": regret.max().item(),
+            "eval/inference_error_avg": err.mean().item(),
+            "eval/inference_error_worst": err.max().item(),
+        }, e + 1)

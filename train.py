@@ -1,0 +1,44 @@
+"""Train agent y's adaptive policy, then run the paper's test phase (its Algorithm 1).
+
+    python train.py algo=adaptdqn                       # one run -> outputs/adaptdqn/<time>/
+    python train.py -m algo=adaptpool_1,adaptdqn,rand   # a sweep -> outputs/multirun/<time>/
+    python train.py --help                              # the config groups
+
+The run folder receives the resolved config (.hydra/), TensorBoard events, a checkpoint where
+something was trained, results.npz (total reward and theta_e per type, run and episode),
+summary.json and PNG figures.
+"""
+
+import hydra
+from hydra.utils import instantiate
+from omegaconf import DictConfig
+
+from rp_torchrl.algos import check_policy
+from rp_torchrl.run import make_context, save_outputs
+from rp_torchrl.evaluation import check_compatible, run_protocol
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="config")
+def main(cfg: DictConfig) -> dict:
+    # Every component is built (and checked) before any work starts.
+    ctx = make_context(cfg)
+    spec = instantiate(cfg.env)
+    # (_partial_: Hydra would turn the spec into a config if passed through instantiate itself)
+    inference = instantiate(cfg.inference, _partial_=True)(spec=spec)
+    protocol = instantiate(cfg.eval)
+    check_compatible(protocol.mode, inference)
+
+    # Training phase: psi <- TRAINING(Theta_train)
+    psi = check_policy(instantiate(cfg.algo.train, _partial_=True)(spec=spec, ctx=ctx))
+
+    # Test phase: for each theta_test, run and episode e: theta_e <- INFERENCE(O), act with psi(., theta_e)
+    bar = ctx.progress_bar(protocol.episodes, f"test phase ({protocol.mode})")
+    results = run_protocol(psi, inference.to(ctx.device), spec, protocol, seed=cfg.seed, device=ctx.device,
+                           progress=lambda e: bar.update(1), log=ctx.log)
+    summary = save_outputs(ctx, cfg.algo.name, results, {"algo": cfg.algo.name})
+    ctx.close()
+    return summary
+
+
+if __name__ == "__main__":
+    main()
