@@ -11,6 +11,7 @@ import math
 import pytest
 import torch
 from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import check_env_specs
 
 from rp_torchrl.envs import GatheringEnv, ThetaTransform
 from rp_torchrl.game import GameSpec, cell_features, single_agent_kernel, soft_bellman_policy, theta_grid
@@ -197,11 +198,12 @@ def test_mce_on_extreme_types_matches_x_policy_not_theta(thousand_episodes):
     For theta_test = (1, -1) x walks to fruit 1 and stays there; it almost never sees fruit 2.
     Once theta_1 ~ 1, every type (1, b) with b <= ~0 sends x to fruit 1 too, so mu_2(theta) and
     mu_hat_2 are both ~0.03 and the theta_2 step is ~eta * 0.03 = 3e-5 per episode: after 1,000
-    episodes theta_2 has moved from 0 only to ~-0.03. Measured (seeds 0-2, 5 more runs): theta_1
-    in 0.95..1.0, theta_2 in -0.034..-0.024, so |theta_e - theta_test| ~0.97 (not < 0.3). The
-    types are not identifiable from x's behaviour (the paper's point): the policy distance
-    (occupancy-weighted total variation of x's policies) is 0.0001..0.01, against 0.338 for the
-    prior (0, 0). (-1, 1) is the mirror image.
+    episodes theta_2 has moved from 0 only to ~-0.03. Measured over 16 runs (both types, seeds
+    0-2 of this fixture and 5 more runs each): the favoured coordinate 0.95..1.0, the other
+    -0.034..-0.024, so |theta_e - theta_test| = 0.967..0.977 (not < 0.3). The types are not
+    identifiable from x's behaviour (the paper's point): the policy distance (occupancy-weighted
+    total variation of x's policies) is 0.0001..0.0103, against 0.338 for the prior (0, 0).
+    (-1, 1) is the mirror image.
     """
     theta, est = thousand_episodes
     for target in ([1.0, -1.0], [-1.0, 1.0]):
@@ -320,6 +322,20 @@ def test_transform_and_standalone_give_the_same_estimates(make):
         torch.testing.assert_close(post, module.posterior(env.transform.state), rtol=0, atol=1e-6)
         torch.testing.assert_close(post.sum(-1), torch.ones(B, dtype=torch.float64), rtol=0, atol=1e-5)
         torch.testing.assert_close(post @ module.grid, standalone[:, -1], rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("make", [lambda: MCEIRLInference(SPEC), lambda: BayesInference(SPEC, update_every="step", emit="map")],
+                         ids=["mce", "bayes-step-map"])
+def test_transform_specs_and_new_partners_restart_from_the_prior(make):
+    """With a type sampler every reset brings a new partner: the estimate goes back to the prior."""
+    module = make()
+    env = TransformedEnv(GatheringEnv(SPEC, batch_size=2, seed=1), ThetaTransform(module))
+    check_env_specs(env)
+    td = env.rollout(2 * HORIZON, break_when_any_done=False)
+    prior = module.estimate(module.init_state(2)).float()
+    assert (td["next", "theta_t"][:, HORIZON - 1] != prior).any()  # it moved during episode 1
+    torch.testing.assert_close(td["theta_t"][:, HORIZON], prior, rtol=0, atol=0)  # new partner: prior again
+    assert not torch.equal(td["theta"][:, 0], td["theta"][:, HORIZON])  # the partner did change
 
 
 # ----------------------------------------------------------------------------- bad input
