@@ -74,8 +74,11 @@ def _inferred(inference: TypeInference, state: TensorDict) -> TensorDict:
 @torch.no_grad()
 def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: GameSpec, cfg: EvalConfig,
                  seed: int = 0, device="cpu", progress: Callable[[int], None] | None = None,
-                 log: Callable[[dict, int], None] | None = None) -> ProtocolResults:
-    """Run the protocol; ``progress(e)`` after each episode, ``log(curves_at_e, e)`` likewise."""
+                 log: Callable[[dict, int], None] | None = None, sample_rows: int = 100_000) -> ProtocolResults:
+    """Run the protocol; ``progress(e)`` after each episode, ``log(curves_at_e, e)`` likewise.
+
+    ``sample_rows`` bounds how many x episodes the exact mode samples at once (memory:
+    ``sample_rows * horizon * 2`` bytes)."""
     check_compatible(cfg.mode, inference)
     start = time.perf_counter()
     types = theta_grid(cfg.type_step, device=device)
@@ -96,6 +99,10 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
         everyone = torch.ones(N, dtype=torch.bool, device=device)
         state = inference.new_partner(inference.init_state(N, device), everyone, types[type_idx])
         last_theta, last_G = None, None
+        # x's episodes are i.i.d. given its type (it always restarts and ignores y), so several
+        # episodes are drawn at once: the per-step cost of sampling is mostly fixed overhead.
+        per_draw = max(1, min(E, sample_rows // N))
+        episodes_drawn = None
         for e in range(E):
             inferred = _inferred(inference, state)
             theta_e = inferred["theta_t"].to(torch.float64)
@@ -114,7 +121,12 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
                     G[rows] = returns.of_tables(type_idx[rows], policy.episode_tables(sub))
             totals[:, e], thetas[:, e] = G, theta_e
             last_theta, last_G = theta_e, G
-            x_cells, x_actions = sample_partner_episode(partner, spec, generator)
+            j = e % per_draw
+            if j == 0:
+                n_draw = min(per_draw, E - e)
+                cells, acts = sample_partner_episode(partner.repeat_interleave(n_draw, 0), spec, generator, dtype=torch.uint8)
+                episodes_drawn = (cells.view(N, n_draw, T), acts.view(N, n_draw, T))
+            x_cells, x_actions = (x[:, j].long() for x in episodes_drawn)
             state = inference.start_episode(state, everyone)
             state = inference.observe_episode(state, x_cells, x_actions)
             state = inference.end_episode(state, everyone)

@@ -48,7 +48,7 @@ def sparse_row_cdf(probs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, tor
 
 def sample_partner_episode(policy: torch.Tensor, spec: GameSpec, generator: torch.Generator | None = None,
                            start: int | torch.Tensor | None = None,
-                           horizon: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                           horizon: int | None = None, dtype: torch.dtype = torch.long) -> tuple[torch.Tensor, torch.Tensor]:
     """Sample one episode of x per row: ``a_t ~ policy[n, x_t, .]``, ``x_{t+1} ~ P[a_t, x_t, .]``.
 
     Args:
@@ -57,6 +57,7 @@ def sample_partner_episode(policy: torch.Tensor, spec: GameSpec, generator: torc
         generator: a ``torch.Generator`` on the policy's device (None: torch's default one).
         start: x's cell at t = 0: an int or an (N,) tensor (default ``spec.start_x``).
         horizon: number of steps T (default ``spec.horizon``).
+        dtype: integer dtype of the returned tensors (``torch.uint8`` stores many episodes at once).
 
     Returns:
         ``(x_cells, x_actions)``, both (N, T) int64: ``x_cells[:, t]`` is x's cell at step t
@@ -85,8 +86,8 @@ def sample_partner_episode(policy: torch.Tensor, spec: GameSpec, generator: torc
 
     flat_next_cells, width = next_cells.reshape(-1), next_cells.shape[1]
     # time-major buffers: each step writes one contiguous row
-    x_cells = torch.empty(T, N, dtype=torch.long, device=device)
-    x_actions = torch.empty(T, N, dtype=torch.long, device=device)
+    x_cells = torch.empty(T, N, dtype=dtype, device=device)
+    x_actions = torch.empty(T, N, dtype=dtype, device=device)
     for t in range(T):
         u = torch.rand(2, N, generator=generator, dtype=torch.float64, device=device)
         a = inverse_cdf_sample(policy_cdf[row_offset + x], u[0])
