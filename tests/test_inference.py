@@ -15,7 +15,7 @@ from torchrl.envs.utils import check_env_specs
 
 from rp_torchrl.envs import GatheringEnv, ThetaTransform
 from rp_torchrl.game import GameSpec, cell_features, single_agent_kernel, soft_bellman_policy, theta_grid
-from rp_torchrl.game.sampling import inverse_cdf_sample, sample_partner_episode, sparse_row_cdf
+from rp_torchrl.game.sampling import PartnerSampler, alias_table, sample_partner_episode
 from rp_torchrl.inference import BayesInference, MCEIRLInference, TypeInference
 from rp_torchrl.inference.evaluation import inference_error, partner_policy_distance, simulate_inference
 
@@ -67,16 +67,27 @@ def within_standard_errors(empirical: torch.Tensor, p: torch.Tensor, n: int, k: 
 
 
 # ----------------------------------------------------------------------------- x's sampler
-def test_sparse_row_cdf_picks_the_same_cell_as_the_full_row():
-    kernel = single_agent_kernel(SPEC).reshape(-1, C)
-    columns, cdf, last = sparse_row_cdf(kernel)
-    assert columns.shape[1] == 5  # 4 neighbours and the cell itself, at most
+def test_alias_tables_reproduce_their_distribution_exactly():
     g = torch.Generator().manual_seed(0)
-    rows = torch.randint(0, kernel.shape[0], (100_000,), generator=g)
-    u = torch.rand(100_000, generator=g, dtype=torch.float64)
-    full = inverse_cdf_sample(kernel.cumsum(-1)[rows], u)
-    sparse = columns[rows, torch.minimum((cdf[rows] < u[:, None]).sum(-1), last[rows])]
-    assert torch.equal(full, sparse)
+    probs = torch.softmax(3 * torch.randn(500, 25, dtype=torch.float64, generator=g), -1)
+    probs[:, 7] = 0.0  # an impossible outcome must never be drawn
+    probs /= probs.sum(-1, keepdim=True)
+    accept, alias = alias_table(probs)
+    law = accept / 25 + torch.zeros_like(probs).scatter_add(1, alias, (1 - accept) / 25)
+    torch.testing.assert_close(law, probs, rtol=0, atol=1e-14)
+    assert (accept[:, 7] == 0).all() and not (alias == 7).any()
+
+
+def test_sampler_draws_action_and_move_from_their_joint_law():
+    """One step from the start cell: the empirical (a, x') law equals pi(a | x) P[a, x, x']."""
+    policy = x_policy(types([0.6, 0.2]))
+    n = 200_000
+    cells, actions = PartnerSampler(policy, SPEC).sample(torch.zeros(n, dtype=torch.long), torch.Generator().manual_seed(2), horizon=2)
+    joint = torch.zeros(5, C, dtype=torch.float64).index_put_((actions[:, 0], cells[:, 1]), torch.ones(n, dtype=torch.float64),
+                                                           accumulate=True) / n
+    exact = policy[0, SPEC.start_x][:, None] * single_agent_kernel(SPEC)[:, SPEC.start_x]
+    assert within_standard_errors(joint.reshape(-1), exact.reshape(-1), n)
+    assert (joint[exact == 0] == 0).all()
 
 
 def test_sampler_matches_exact_marginals_and_policy():
@@ -152,7 +163,7 @@ def test_mce_expected_counts_match_forward_propagation():
     module = MCEIRLInference(SPEC)
     thetas = types([0.3, -0.2], [-1.0, 1.0], [0.0, 0.0])
     phi = cell_features(SPEC)
-    for theta, mu in zip(thetas, module.expected_counts(thetas)):
+    for theta, mu in zip(thetas, module.expected_counts(thetas)[0]):
         marginals = exact_marginals(x_policy(theta)[0], HORIZON)
         reference = ((GAMMA ** torch.arange(HORIZON, dtype=torch.float64))[:, None] * (marginals @ phi)).sum(0)
         torch.testing.assert_close(mu, reference, rtol=1e-10, atol=1e-10)
@@ -162,7 +173,7 @@ def test_mce_clips_to_theta_and_step_path_equals_vectorised_path():
     cells, actions = sample_runs(types([1.0, -1.0]), 2, seed=7)
     module = MCEIRLInference(SPEC, eta=0.1, init=(0.3, 0.0))
     est = module.infer(cells, actions)
-    gap = discounted_fruit_counts(cells[0, 0]) - module.expected_counts(types([0.3, 0.0]))[0]
+    gap = discounted_fruit_counts(cells[0, 0]) - module.expected_counts(types([0.3, 0.0]))[0][0]
     assert gap[0] > 10  # mu(0.3, 0) = (14.6, 1.8); x of type (1, -1) collects ~60 of fruit 1
     assert est[0, 1, 0] == 1.0  # 0.3 + 0.1 * gap_1 > 1: clipped
     torch.testing.assert_close(est[0, 1, 1], (0.1 * gap[1]).clamp(-1, 1), rtol=0, atol=1e-12)

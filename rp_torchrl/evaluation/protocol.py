@@ -24,7 +24,7 @@ from torchrl.envs import TransformedEnv
 from ..envs.gathering import GatheringEnv
 from ..envs.transforms import ThetaTransform
 from ..game.mdp import gathering_mdp
-from ..game.sampling import sample_partner_episode
+from ..game.sampling import PartnerSampler
 from ..game.soft_bellman import soft_bellman_policy
 from ..game.solvers import episode_return
 from ..game.spec import GameSpec, grid_points_per_side, theta_grid
@@ -94,7 +94,7 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
 
     if cfg.mode == "exact":
         generator = torch.Generator(device=device).manual_seed(seed)
-        partner = soft_bellman_policy(types, spec).policy[type_idx]
+        partner = PartnerSampler(soft_bellman_policy(types, spec).policy, spec)
         returns = ExpectedReturns(mdps, T)
         everyone = torch.ones(N, dtype=torch.bool, device=device)
         state = inference.new_partner(inference.init_state(N, device), everyone, types[type_idx])
@@ -124,7 +124,7 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
             j = e % per_draw
             if j == 0:
                 n_draw = min(per_draw, E - e)
-                cells, acts = sample_partner_episode(partner.repeat_interleave(n_draw, 0), spec, generator, dtype=torch.uint8)
+                cells, acts = partner.sample(type_idx.repeat_interleave(n_draw, 0), generator, dtype=torch.uint8)
                 episodes_drawn = (cells.view(N, n_draw, T), acts.view(N, n_draw, T))
             x_cells, x_actions = (x[:, j].long() for x in episodes_drawn)
             state = inference.start_episode(state, everyone)

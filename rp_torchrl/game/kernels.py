@@ -6,6 +6,8 @@ Conventions (SPEC.md): cell ``c = row * size + col``; joint state ``s = x * C + 
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 from .spec import ACTION_DELTAS, NUM_ACTIONS, GameSpec, check_theta
@@ -20,14 +22,9 @@ def _move(size: int, cell: int, delta: tuple[int, int]) -> int:
     return cell
 
 
-def single_agent_kernel(spec: GameSpec, dtype=torch.float64, device=None) -> torch.Tensor:
-    """The single-agent kernel ``P[a, c, c']`` of SPEC.md, shape (5, C, C).
-
-    ``P[a, c, .] = q * e_{move(c, a)} + (1 - q) / 4 * sum_{d in 4 directions} e_{move(c, d)}``
-    with ``q = move_success``: the intended move happens with probability q, otherwise the
-    agent lands on one of its four neighbours uniformly, and mass of any off-grid move stays
-    on ``c``.
-    """
+@functools.lru_cache(maxsize=32)
+def _kernel(size: int, move_success: float) -> torch.Tensor:
+    spec = GameSpec(size=size, move_success=move_success, fruit_cells=(0, 1), start_x=0, start_y=0)
     n, C = spec.size, spec.num_cells
     q = spec.move_success
     slip = (1.0 - q) / 4.0
@@ -37,7 +34,19 @@ def single_agent_kernel(spec: GameSpec, dtype=torch.float64, device=None) -> tor
             P[a, c, _move(n, c, delta)] += q
             for d in ACTION_DELTAS[:4]:
                 P[a, c, _move(n, c, d)] += slip
-    return P.to(dtype=dtype, device=device)
+    return P
+
+
+def single_agent_kernel(spec: GameSpec, dtype=torch.float64, device=None) -> torch.Tensor:
+    """The single-agent kernel ``P[a, c, c']`` of SPEC.md, shape (5, C, C).
+
+    ``P[a, c, .] = q * e_{move(c, a)} + (1 - q) / 4 * sum_{d in 4 directions} e_{move(c, d)}``
+    with ``q = move_success``: the intended move happens with probability q, otherwise the
+    agent lands on one of its four neighbours uniformly, and mass of any off-grid move stays
+    on ``c``.
+    """
+    # built once per (size, move_success) with Python loops, then copied
+    return _kernel(spec.size, spec.move_success).to(dtype=dtype, device=device, copy=True)
 
 
 def cell_features(spec: GameSpec, dtype=torch.float64, device=None) -> torch.Tensor:

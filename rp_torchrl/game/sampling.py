@@ -1,10 +1,13 @@
 """Batched sampling of agent x's trajectories on its own (x ignores y, SPEC.md).
 
 Agent x's behaviour does not depend on y, so an evaluator or a test can sample x's episodes
-without stepping the joint environment. The dynamics are exactly those of
+without stepping the joint environment. The dynamics are those of
 :class:`~rp_torchrl.envs.GatheringEnv`: at step t x draws ``a_t ~ pi^x(. | x_t)`` and then
-``x_{t+1} ~ P[a_t, x_t, .]`` (:func:`~rp_torchrl.game.kernels.single_agent_kernel`), both by
-inverse-CDF sampling of float64 uniforms.
+``x_{t+1} ~ P[a_t, x_t, .]`` (:func:`~rp_torchrl.game.kernels.single_agent_kernel`).
+
+The pair (a_t, x_{t+1}) is drawn in one go from its joint law ``pi^x(a | x) P[a, x, x']`` by
+Walker's alias method: a table per (type, cell) built once, then O(1) work per draw (one
+uniform, two lookups), which matters because the protocol draws 4410 x 500 x 1000 steps.
 """
 
 from __future__ import annotations
@@ -15,40 +18,98 @@ from .kernels import single_agent_kernel
 from .spec import NUM_ACTIONS, GameSpec
 
 
-def inverse_cdf_sample(cdf_rows: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """Index of the first entry of each cdf row with ``cdf >= u``: ``sum_k [cdf_k < u]``.
+def alias_table(probs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Walker/Vose alias tables of the rows of ``probs`` (R, M) (each row sums to 1).
 
-    The clamp keeps a row whose last cumulative sum falls short of 1 by round-off from
-    returning one past the last index (the same rule as GatheringEnv).
+    Returns ``(accept, alias)`` (R, M): draw a column j uniformly, keep it with probability
+    ``accept[r, j]``, else take ``alias[r, j]``. Then column k comes out with probability
+    ``(accept[r, k] + sum_{j: alias[r, j] = k} (1 - accept[r, j])) / M = probs[r, k]``.
+    Built for all rows at once: each pass pairs one under-full column of every row with one
+    over-full column, so at most M passes.
     """
-    return (cdf_rows < u[:, None]).sum(-1).clamp_max(cdf_rows.shape[-1] - 1)
+    R, M = probs.shape
+    scaled = probs.to(torch.float64) * M
+    accept = torch.ones(R, M, dtype=torch.float64, device=probs.device)
+    alias = torch.arange(M, device=probs.device).expand(R, M).clone()
+    open_ = torch.ones(R, M, dtype=torch.bool, device=probs.device)
+    rows = torch.arange(R, device=probs.device)
+    for _ in range(M):
+        small = open_ & (scaled < 1.0)
+        large = open_ & (scaled >= 1.0)
+        active = small.any(1) & large.any(1)
+        if not active.any():
+            break
+        r = rows[active]
+        s = small[r].to(torch.uint8).argmax(1)
+        l = large[r].to(torch.uint8).argmax(1)
+        accept[r, s] = scaled[r, s]
+        alias[r, s] = l
+        open_[r, s] = False
+        scaled[r, l] -= 1.0 - scaled[r, s]
+    # whatever is left open is full up to round-off: keep it
+    return accept, alias
 
 
-def sparse_row_cdf(probs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Each row of a stochastic matrix (R, M) restricted to its support, for narrow inverse-CDF draws.
+class PartnerSampler:
+    """Samples episodes of x for a batch of types, each row of a batch naming its type.
 
-    Returns ``(columns, cdf, last)``: ``columns[r, k]`` is the k-th column with non-zero mass in
-    row r (ascending; padded with the row's last support column), ``cdf[r, k]`` the cumulative
-    sum of the row up to that column, and ``last[r]`` the index of the row's last support entry.
-    Zeros add nothing to a cumulative sum, so ``columns[r, min(sum_k [cdf[r, k] < u], last[r])]``
-    is exactly the column that inverse-CDF sampling over the full row picks for the same ``u``
-    (except for a ``u`` above the row's total by round-off, ~1e-16 of draws: then this picks
-    the last support column, never a column without mass).
+    ``policy`` (K, C, A): x's policy for each of K types. Outcomes of a step from cell x are
+    the pairs (a, k) of an action and the k-th cell reachable under it (5 at most).
     """
-    support = probs > 0
-    width = max(int(support.sum(-1).max()), 1)
-    # stable sort puts the support columns first, in ascending column order
-    order = torch.sort((~support).to(torch.uint8), dim=-1, stable=True).indices[:, :width]
-    last = (support.sum(-1) - 1).clamp_min(0)
-    k = torch.arange(width, device=probs.device)
-    columns = torch.gather(order, 1, torch.minimum(k, last[:, None]))
-    cdf = torch.gather(probs.cumsum(-1), 1, columns)
-    return columns, cdf, last
+
+    def __init__(self, policy: torch.Tensor, spec: GameSpec):
+        C = spec.num_cells
+        if policy.ndim != 3 or policy.shape[1:] != (C, NUM_ACTIONS):
+            raise ValueError(f"policy must have shape (N, {C}, {NUM_ACTIONS}) (one x policy per row); got {tuple(policy.shape)}")
+        self.spec, self.device = spec, policy.device
+        K = policy.shape[0]
+        P = single_agent_kernel(spec, device=self.device)  # (A, C, C)
+        width = int((P > 0).sum(-1).max())
+        # the reachable cells of each kernel row, in ascending order, and their probabilities
+        order = torch.sort((P <= 0).to(torch.uint8), dim=-1, stable=True).indices[..., :width]  # (A, C, W)
+        reach_p = torch.gather(P, -1, order)  # zero where a row has fewer than W reachable cells
+        joint = policy.to(torch.float64)[..., :, None] * reach_p.permute(1, 0, 2)[None]  # (K, C, A, W)
+        M = NUM_ACTIONS * width
+        accept, alias = alias_table(joint.reshape(K * C, M))
+        self.M = M
+        self.accept = accept.reshape(-1)
+        self.alias = alias.reshape(-1)
+        # outcome (a, k) of column j = a * W + k from cell x
+        j = torch.arange(M, device=self.device)
+        self.outcome_action = (j // width).repeat(C)  # indexed by x * M + j
+        self.outcome_cell = order.permute(1, 0, 2).reshape(C, M).reshape(-1)  # order[a, x, k] at x * M + j
+
+    def sample(self, types: torch.Tensor, generator: torch.Generator | None = None, start: int | torch.Tensor | None = None,
+               horizon: int | None = None, dtype: torch.dtype = torch.long) -> tuple[torch.Tensor, torch.Tensor]:
+        """One episode per row of ``types`` (N,) (type indices): ``(x_cells, x_actions)``, (N, T)."""
+        spec, C, M = self.spec, self.spec.num_cells, self.M
+        T = spec.horizon if horizon is None else int(horizon)
+        if T < 1:
+            raise ValueError(f"horizon must be an integer >= 1; got {horizon!r}")
+        N = types.shape[0]
+        x = torch.as_tensor(spec.start_x if start is None else start, dtype=torch.long, device=self.device).expand(N).clone()
+        if x.numel() and (x.min() < 0 or x.max() >= C):
+            raise ValueError(f"start must be cell indices in 0..{C - 1}; got values in {x.min().item()}..{x.max().item()}")
+        base = types.to(self.device).long() * (C * M)
+        x_cells = torch.empty(T, N, dtype=dtype, device=self.device)  # time-major: each step writes a row
+        x_actions = torch.empty(T, N, dtype=dtype, device=self.device)
+        for t in range(T):
+            scaled = torch.rand(N, generator=generator, dtype=torch.float64, device=self.device) * M
+            column = scaled.long().clamp_max(M - 1)
+            local = x * M + column
+            slot = base + local
+            # one uniform serves both draws: its integer part picks the column, its fraction accepts
+            keep = (scaled - column) < self.accept[slot]
+            outcome = torch.where(keep, local, x * M + self.alias[slot])
+            x_cells[t] = x
+            x_actions[t] = self.outcome_action[outcome]
+            x = self.outcome_cell[outcome]
+        return x_cells.T.contiguous(), x_actions.T.contiguous()
 
 
 def sample_partner_episode(policy: torch.Tensor, spec: GameSpec, generator: torch.Generator | None = None,
-                           start: int | torch.Tensor | None = None,
-                           horizon: int | None = None, dtype: torch.dtype = torch.long) -> tuple[torch.Tensor, torch.Tensor]:
+                           start: int | torch.Tensor | None = None, horizon: int | None = None,
+                           dtype: torch.dtype = torch.long) -> tuple[torch.Tensor, torch.Tensor]:
     """Sample one episode of x per row: ``a_t ~ policy[n, x_t, .]``, ``x_{t+1} ~ P[a_t, x_t, .]``.
 
     Args:
@@ -60,41 +121,9 @@ def sample_partner_episode(policy: torch.Tensor, spec: GameSpec, generator: torc
         dtype: integer dtype of the returned tensors (``torch.uint8`` stores many episodes at once).
 
     Returns:
-        ``(x_cells, x_actions)``, both (N, T) int64: ``x_cells[:, t]`` is x's cell at step t
+        ``(x_cells, x_actions)``, both (N, T): ``x_cells[:, t]`` is x's cell at step t
         (t = 0 is the start cell) and ``x_actions[:, t]`` the action x took there.
+    For many rows of few types, build a :class:`PartnerSampler` once instead.
     """
-    C = spec.num_cells
-    if policy.ndim != 3 or policy.shape[1:] != (C, NUM_ACTIONS):
-        raise ValueError(f"policy must have shape (N, {C}, {NUM_ACTIONS}) (one x policy per row); got {tuple(policy.shape)}")
-    T = spec.horizon if horizon is None else int(horizon)
-    if T < 1:
-        raise ValueError(f"horizon must be an integer >= 1; got {horizon!r}")
-    N, device = policy.shape[0], policy.device
-    if start is None:
-        start = spec.start_x
-    x = torch.as_tensor(start, dtype=torch.long, device=device).expand(N).clone()
-    if x.numel() and (x.min() < 0 or x.max() >= C):
-        raise ValueError(f"start must be cell indices in 0..{C - 1}; got values in {x.min().item()}..{x.max().item()}")
-
-    # Flattened CDF tables so that each step is two row gathers: policy row n * C + x, kernel row
-    # a * C + x. A kernel row has at most 5 reachable cells out of C: sampling over its support
-    # only is 5x narrower and picks the same cell for the same uniform.
-    policy_cdf = policy.to(torch.float64).cumsum(-1).reshape(N * C, NUM_ACTIONS)
-    kernel = single_agent_kernel(spec, device=device).reshape(NUM_ACTIONS * C, C)
-    next_cells, kernel_cdf, kernel_last = sparse_row_cdf(kernel)
-    row_offset = torch.arange(N, device=device) * C
-
-    flat_next_cells, width = next_cells.reshape(-1), next_cells.shape[1]
-    # time-major buffers: each step writes one contiguous row
-    x_cells = torch.empty(T, N, dtype=dtype, device=device)
-    x_actions = torch.empty(T, N, dtype=dtype, device=device)
-    for t in range(T):
-        u = torch.rand(2, N, generator=generator, dtype=torch.float64, device=device)
-        a = inverse_cdf_sample(policy_cdf[row_offset + x], u[0])
-        x_cells[t] = x
-        x_actions[t] = a
-        row = a * C + x
-        # the clamp is to the row's own last support entry, not to the padded width
-        k = torch.minimum((kernel_cdf[row] < u[1, :, None]).sum(-1), kernel_last[row])
-        x = flat_next_cells[row * width + k]
-    return x_cells.T.contiguous(), x_actions.T.contiguous()
+    sampler = PartnerSampler(policy, spec)
+    return sampler.sample(torch.arange(policy.shape[0], device=policy.device), generator, start, horizon, dtype)

@@ -62,7 +62,10 @@ class MCEIRLInference(TypeInference):
     # --- state ---------------------------------------------------------------
     def init_state(self, batch_size: int, device=None) -> TensorDict:
         theta = self.init_theta.to(device).expand(batch_size, 2).clone()
-        return TensorDict(theta=theta, mu_hat=torch.zeros_like(theta), batch_size=[batch_size], device=device)
+        # soft_v: x's soft value function for the current estimate, kept to warm-start the next
+        # solve (the estimate moves little between episodes); NaN = not solved yet.
+        soft_v = torch.full((batch_size, self.spec.num_cells), float("nan"), dtype=torch.float64, device=device)
+        return TensorDict(theta=theta, mu_hat=torch.zeros_like(theta), soft_v=soft_v, batch_size=[batch_size], device=device)
 
     def start_episode(self, state: TensorDict, mask: torch.Tensor) -> TensorDict:
         state["mu_hat"][mask] = 0.0
@@ -92,21 +95,25 @@ class MCEIRLInference(TypeInference):
         state["mu_hat"] += discounted_feature_counts(x_cells, self.features, self.spec.gamma).to(state["mu_hat"])
         return state
 
-    def expected_counts(self, theta: torch.Tensor) -> torch.Tensor:
-        """``mu(theta)``: exact expected discounted feature counts of x's soft-Bellman policy, (N, 2)."""
+    def expected_counts(self, theta: torch.Tensor, soft_v: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``mu(theta)``: exact expected discounted feature counts of x's soft-Bellman policy, (N, 2),
+        and that policy's soft values (N, C). ``soft_v`` warm-starts the solve."""
         kernel = self.kernel.to(theta.device)
         # soft_bellman_policy(theta, spec) with the kernel built once: rebuilding it (Python
         # loops) costs more than the whole solve for a small batch, and this runs every episode.
-        policy = solve_soft_bellman(partner_reward(theta, self.spec), kernel, self.spec.gamma, self.spec.tau).policy
-        return expected_feature_counts(policy, kernel, self.features.to(theta.device),
-                                       self.spec.start_x, self.spec.gamma, self.spec.horizon)
+        sol = solve_soft_bellman(partner_reward(theta, self.spec), kernel, self.spec.gamma, self.spec.tau, v0=soft_v)
+        mu = expected_feature_counts(sol.policy, kernel, self.features.to(theta.device),
+                                     self.spec.start_x, self.spec.gamma, self.spec.horizon)
+        return mu, sol.v
 
     def end_episode(self, state: TensorDict, mask: torch.Tensor) -> TensorDict:
         """``theta <- clip(theta + eta * (mu_hat - mu(theta)), -1, 1)`` for the masked rows."""
         rows = mask.reshape(-1).nonzero()[:, 0]
         if len(rows):
-            theta, mu_hat = state["theta"][rows], state["mu_hat"][rows]
-            step = self.eta * (mu_hat - self.expected_counts(theta))
+            theta, mu_hat, soft_v = state["theta"][rows], state["mu_hat"][rows], state["soft_v"][rows]
+            warm = None if torch.isnan(soft_v).any() else soft_v
+            mu, state["soft_v"][rows] = self.expected_counts(theta, warm)
+            step = self.eta * (mu_hat - mu)
             state["theta"][rows] = (theta + step).clamp(-1.0, 1.0)
             state["mu_hat"][rows] = 0.0
         return state
