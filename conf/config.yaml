@@ -4,8 +4,10 @@
 # One group per swappable part; `python train.py --help` lists them.
 defaults:
   - env: gathering
-  - algo: adaptpool_0.25
+  # inference before algo: an algo config may replace it (oracle, rand, adaptpool_risk) with
+  # `override /inference@_global_.inference: ...`, which Hydra honours only for a group listed earlier
   - inference: mce_irl
+  - algo: adaptpool_0.25
   - eval: quick
   - logger: tensorboard
   - launcher: basic
