@@ -30,6 +30,8 @@ def main(cfg: DictConfig) -> dict:
 
     # Training phase: psi <- TRAINING(Theta_train)
     psi = check_policy(instantiate(cfg.algo.train, _partial_=True)(spec=spec, ctx=ctx))
+    if hasattr(psi, "check_inference"):  # policies that read the inference module's output beyond theta_t
+        psi.check_inference(inference)
 
     # Test phase: for each theta_test, run and episode e: theta_e <- INFERENCE(O), act with psi(., theta_e)
     bar = ctx.progress_bar(protocol.episodes, f"test phase ({protocol.mode})")

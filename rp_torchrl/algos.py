@@ -46,3 +46,33 @@ def check_policy(policy) -> TypeConditionedPolicy:
     if not isinstance(policy, TypeConditionedPolicy):
         raise TypeError(f"algo.train must build a TypeConditionedPolicy; got {type(policy).__name__}")
     return policy
+
+
+def adaptpool_posterior(rule: str = "risk", eps: float = 0.25, level: float = 0.99, update: str = "episode",
+                        grid_step: float | None = None, grid_points=None, *, spec: GameSpec,
+                        ctx: RunContext) -> "RiskPoolPolicy":
+    """adaptpool_risk / adaptpool_minimax: the candidates are the best responses of Theta_eps; each
+    episode (or step) the one of least posterior-expected regret (``rule="risk"``) or of least
+    worst regret over the credible set of mass ``level`` (``"minimax"``). The regret table over
+    the posterior's grid (the inference module's: the configs pass ``inference.grid_step`` /
+    ``grid_points``) is computed exactly once and cached in ``ctx.cache_dir``."""
+    import time
+
+    from .policies.risk import RiskPoolPolicy
+
+    if grid_step is None and grid_points is None:
+        raise ValueError(f"adaptpool_{rule} acts on a posterior over a grid: it needs inference=bayes "
+                         "(the config reads the grid from inference.grid_step / inference.grid_points)")
+    if grid_points is not None:
+        grid_points = [[float(v) for v in point] for point in grid_points]  # Hydra hands ListConfigs
+        grid_step = None
+    start = time.perf_counter()
+    policy = RiskPoolPolicy.from_grids(grid_step, grid_points, eps, spec, rule=rule, level=level, update=update,
+                                       cache_dir=ctx.cache_dir).to(ctx.device)
+    seconds = time.perf_counter() - start
+    regret = policy.regret
+    log.info("adaptpool_%s: %d candidates (Theta_%s) x %d posterior grid points, regret table in %.1f s "
+             "(G-regret of the candidates: best column worst %.3f, mean %.3f)", rule, len(policy.points), eps,
+             len(policy.grid), seconds, float(regret.amax(0).min()), float(regret.mean(0).min()))
+    ctx.log({"train/regret_table_seconds": seconds}, 0)
+    return policy

@@ -6,3 +6,9 @@ from .pool import PoolPolicy, nearest_grid_index
 
 __all__ = ["BestResponsePolicy", "FixedChoice", "PoolPolicy", "TypeConditionedPolicy", "fixed_candidate",
            "fixed_policy", "j_regret_table", "nearest_grid_index"]
+
+from .risk import (MinimaxPoolPolicy, RiskPoolPolicy, credible_order, credible_set, credible_worst_regret,
+                   expected_regret, g_regret_table, pick_min_rows)
+
+__all__ += ["MinimaxPoolPolicy", "RiskPoolPolicy", "credible_order", "credible_set", "credible_worst_regret",
+            "expected_regret", "g_regret_table", "pick_min_rows"]

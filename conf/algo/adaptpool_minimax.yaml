@@ -1,0 +1,20 @@
+# adaptpool_minimax: the pool policy (best responses of Theta_eps) of least worst G-regret over the
+# posterior's credible set (the smallest set of grid points holding at least `level` of the mass).
+#   python train.py algo=adaptpool_minimax inference=bayes
+# The regret table's grid is the inference module's (read from it below); the table is computed
+# exactly once and cached in cache_dir, for every run of a sweep.
+defaults:
+  - override /inference@_global_.inference: bayes
+name: adaptpool_minimax
+rule: minimax
+eps: 0.25            # candidates: best responses of Theta_eps (0.1: all those of Theta_0.1)
+level: 0.99          # minimax: mass of the credible set, in (0, 1]
+update: episode      # episode | step (step: for a posterior that changes every step, eval.mode=rollout)
+train:
+  _target_: rp_torchrl.algos.adaptpool_posterior
+  rule: ${..rule}
+  eps: ${..eps}
+  level: ${..level}
+  update: ${..update}
+  grid_step: ${oc.select:inference.grid_step,null}
+  grid_points: ${oc.select:inference.grid_points,null}

@@ -1,0 +1,332 @@
+"""Pool policies that act on the whole posterior over the partner's type, not on a point estimate.
+
+A point estimate can settle anywhere in a range of types that make x behave alike (x that loves
+fruit 1 never shows how it values fruit 2), and a best response to that point can be a very poor
+response to the true type. These policies pick, among P candidate stationary policies (the
+best responses of a pool), the one that is best *on average* or *in the worst case* under the
+posterior ``p(theta_k | O)`` over a grid theta_1..theta_K (the grid of
+:class:`~rp_torchrl.inference.BayesInference`, written by the ThetaTransform as
+``theta_posterior``):
+
+* rule ``"risk"``:    ``j* = argmin_j sum_k p(theta_k | O) * regret[k, j]``
+* rule ``"minimax"``: ``j* = argmin_j max_{k in C(p, level)} regret[k, j]``, with ``C`` the credible set
+
+where ``regret[k, j] = G_{theta_k}(pi*_{theta_k}) - G_{theta_k}(pi_j)`` is exact (G: the expected
+total reward of one episode, SPEC.md) and computed once per (spec, grid, candidates), cached on
+disk. Scores within 1e-9 of the best tie and the lowest candidate index wins.
+
+The choice is made once per episode (``update="episode"``, the default) or at every step
+(``update="step"``, for a posterior that changes every step: ``BayesInference(update_every="step")``
+in rollout mode). The exact evaluator holds theta_e and the posterior fixed per episode, where
+both give the same choice.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import torch
+from tensordict import TensorDictBase
+
+from ..game.mdp import gathering_mdp
+from ..game.solvers import episode_return
+from ..game.spec import GameSpec, check_theta, grid_points_per_side, theta_grid
+from ..game.tables import best_responses, cached, regret_table, value_table
+from .base import TypeConditionedPolicy
+from .pool import nearest_grid_index
+
+log = logging.getLogger(__name__)
+
+RULES = ("risk", "minimax")
+POLICY_UPDATES = ("episode", "step")
+TIE_TOL = 1e-9  # scores within this of the row's best tie; the lowest candidate index wins
+# elements of one (rows, credible points, candidates) block in the minimax score: ~32 MB of float64
+MINIMAX_BLOCK = 1 << 22
+DEFAULT_GRID_STEP = 0.1  # BayesInference's default grid, Theta_0.1
+
+
+# ---------------------------------------------------------------- the rules, as functions
+def check_posterior(posterior: torch.Tensor, size: int, name: str = "theta_posterior") -> torch.Tensor:
+    """Validate posterior weights (..., K) with K = ``size``: finite, non-negative, positive total.
+
+    Returns them as float64, normalised to sum to 1 per row (the transform writes float32,
+    whose rows sum to 1 only up to ~1e-7)."""
+    if not isinstance(posterior, torch.Tensor):
+        raise ValueError(f"{name} must be a tensor of shape (N, {size}); got {type(posterior).__name__}")
+    if posterior.ndim == 0 or posterior.shape[-1] != size:
+        raise ValueError(f"{name} must have {size} weights per row (one per grid point of the regret table); "
+                         f"got shape {tuple(posterior.shape)} — is the inference grid the one the policy was built for?")
+    posterior = posterior.to(torch.float64)
+    if torch.isnan(posterior).any():
+        raise ValueError(f"{name} must not contain NaN weights; got NaN in {int(torch.isnan(posterior).any(-1).sum())} row(s)")
+    if torch.isinf(posterior).any():
+        raise ValueError(f"{name} must be finite; got infinite weights")
+    if (posterior < 0).any():
+        raise ValueError(f"{name} must be non-negative; got weights down to {posterior.min().item():.3g}")
+    total = posterior.sum(-1, keepdim=True)
+    if (total <= 0).any():
+        raise ValueError(f"{name} must have a positive total weight per row; got a row of zeros")
+    return posterior / total
+
+
+def check_level(level: float) -> float:
+    """A credible level in (0, 1]."""
+    if isinstance(level, bool) or not isinstance(level, (int, float)) or not math.isfinite(level) or not 0.0 < level <= 1.0:
+        raise ValueError(f"algo.level (the credible set's mass) must be a number in (0, 1]; got {level!r}")
+    return float(level)
+
+
+def pick_min_rows(scores: torch.Tensor, tie_tol: float = TIE_TOL) -> torch.Tensor:
+    """Per row of ``scores`` (N, P): the lowest index among those within ``tie_tol`` of the row's minimum, (N,)."""
+    near_best = scores <= scores.amin(-1, keepdim=True) + tie_tol
+    return near_best.to(torch.uint8).argmax(-1)  # argmax returns the first maximal index
+
+
+def expected_regret(posterior: torch.Tensor, regret: torch.Tensor) -> torch.Tensor:
+    """``E_p[regret_j] = sum_k p_k * regret[k, j]`` for each row of ``posterior`` (N, K), (N, P)."""
+    return posterior.to(regret.dtype) @ regret
+
+
+def credible_order(posterior: torch.Tensor, level: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The credible set of each row as ``(order, size)``: the set is ``order[n, :size[n]]``.
+
+    ``order`` (N, K) lists the grid points by weight, descending, equal weights by lower index;
+    ``size`` (N,) is the least m with ``sum of the first m weights >= level`` — the smallest set
+    of grid points holding at least ``level`` of the mass. Where round-off keeps the running
+    total of normalised weights just below a level of 1, the set is every point of positive weight.
+    """
+    level = check_level(level)
+    weights, order = torch.sort(posterior, dim=-1, descending=True, stable=True)
+    cumulative = weights.cumsum(-1)
+    size = (cumulative < level).sum(-1) + 1
+    size = torch.minimum(size, (posterior > 0).sum(-1).clamp_min(1))
+    return order, size
+
+
+def credible_set(posterior: torch.Tensor, level: float) -> torch.Tensor:
+    """The credible set of each row (see :func:`credible_order`) as a mask (N, K)."""
+    order, size = credible_order(posterior, level)
+    in_set = torch.arange(posterior.shape[-1], device=posterior.device) < size[:, None]
+    return torch.zeros_like(in_set).scatter(-1, order, in_set)
+
+
+def credible_worst_regret(posterior: torch.Tensor, regret: torch.Tensor, level: float,
+                          block: int = MINIMAX_BLOCK) -> torch.Tensor:
+    """``max_{k in C(p_n, level)} regret[k, j]`` for each row n and candidate j, (N, P).
+
+    Rows are taken in order of credible-set size, in blocks of about ``block`` elements, so a
+    row whose set is small (a concentrated posterior) costs only its own set's points."""
+    order, size = credible_order(posterior, level)
+    N, P = posterior.shape[0], regret.shape[1]
+    out = torch.empty(N, P, dtype=regret.dtype, device=regret.device)
+    by_size = torch.argsort(size)
+    sorted_size = size[by_size]
+    ends = torch.arange(1, N + 1, device=size.device)
+    lo = 0
+    while lo < N:
+        # rows lo..hi-1 (ascending set sizes): the last one's set decides the block's width
+        cost = sorted_size[lo:] * (ends[lo:] - lo) * P
+        hi = lo + max(1, int((cost <= block).sum()))
+        rows = by_size[lo:hi]
+        width = int(sorted_size[hi - 1])
+        values = regret[order[rows, :width]]  # (n, width, P)
+        outside = torch.arange(width, device=regret.device) >= size[rows, None]
+        out[rows] = values.masked_fill(outside[..., None], float("-inf")).amax(1)
+        lo = hi
+    return out
+
+
+def g_regret_table(grid: torch.Tensor, candidates: torch.Tensor, spec: GameSpec, cache_dir=None) -> torch.Tensor:
+    """``regret[k, j] = G_{theta_k}(pi*_{theta_k}) - G_{theta_k}(candidates[j])``, (K, P), exact.
+
+    ``grid`` (K, 2) are the posterior's types, ``candidates`` (P, S) deterministic tables. Cached
+    on disk keyed by (spec, grid, candidates), so every run of a sweep reuses it. G-regrets can be
+    slightly negative: pi* maximises the discounted J, not the 500-step total G."""
+    grid = check_theta(grid).to(torch.float64).reshape(-1, 2).cpu()
+    candidates = candidates.long().cpu()
+
+    def compute() -> torch.Tensor:
+        optimal_tables = cached("best_responses", (spec.to_dict(), grid), lambda: best_responses(grid, spec).policy, cache_dir)
+        optimal = episode_return(gathering_mdp(grid, spec), optimal_tables, spec.horizon)
+        return regret_table(value_table(candidates, grid, spec, "G"), optimal)
+
+    return cached("g_regret", (spec.to_dict(), grid, candidates), compute, cache_dir)
+
+
+# ---------------------------------------------------------------- the policy
+class RiskPoolPolicy(TypeConditionedPolicy):
+    """Plays the candidate of least posterior-expected regret (``rule="risk"``) or of least worst
+    regret over the posterior's credible set of mass ``level`` (``rule="minimax"``).
+
+    Args:
+        grid: (K, 2) the posterior's grid points (those of the inference module).
+        candidate_points: (P, 2) the types whose best responses are the candidates (labels only).
+        candidate_tables: (P, S) the candidates' action tables.
+        regret: (K, P) ``regret[k, j]``, see :func:`g_regret_table`.
+        rule: "risk" or "minimax" (default: the class's ``default_rule``).
+        level: mass of the credible set (minimax), in (0, 1].
+        update: "episode" (choose at each episode's first step and hold) or "step".
+        posterior_key: where the posterior is read from.
+
+    In a rollout the first step of an episode is the one whose ``x_action`` is -1 (GatheringEnv
+    writes it on every reset).
+    """
+
+    default_rule = "risk"
+
+    def __init__(self, grid: torch.Tensor, candidate_points: torch.Tensor, candidate_tables: torch.Tensor,
+                 regret: torch.Tensor, spec: GameSpec | None = None, rule: str | None = None, level: float = 0.99,
+                 update: str = "episode", posterior_key: str = "theta_posterior", **keys):
+        super().__init__(spec, **keys)
+        rule = self.default_rule if rule is None else rule
+        if rule not in RULES:
+            raise ValueError(f"algo.rule must be one of {RULES}; got {rule!r}")
+        if update not in POLICY_UPDATES:
+            raise ValueError(f"algo.update must be one of {POLICY_UPDATES}; got {update!r}")
+        grid = check_theta(torch.as_tensor(grid, dtype=torch.float64), "grid").reshape(-1, 2)
+        points = check_theta(torch.as_tensor(candidate_points, dtype=torch.float64), "candidate points").reshape(-1, 2)
+        K, P, S = len(grid), len(points), self.spec.num_states
+        if candidate_tables.shape != (P, S):
+            raise ValueError(f"candidate_tables must have shape (P, S) = ({P}, {S}); got {tuple(candidate_tables.shape)}")
+        if regret.shape != (K, P):
+            raise ValueError(f"regret must have shape (grid points, candidates) = ({K}, {P}); got {tuple(regret.shape)}")
+        if not torch.isfinite(regret).all():
+            raise ValueError("regret must be finite")
+        self.rule, self.level, self.update = rule, check_level(level), update
+        self.posterior_key = posterior_key
+        self.posterior_size = K
+        self.in_keys = ["x_cell", "y_cell", "x_action", posterior_key]
+        self.register_buffer("grid", grid)
+        self.register_buffer("points", points)
+        self.register_buffer("tables", candidate_tables.long())
+        self.register_buffer("regret", regret.to(torch.float64))
+        self._held: torch.Tensor | None = None  # the choice held through the current episode, per env row
+
+    @classmethod
+    def from_grids(cls, grid_step: float | None = None, grid_points=None, eps: float = 0.25, spec: GameSpec | None = None,
+                   rule: str | None = None, level: float = 0.99, update: str = "episode", cache_dir=None,
+                   inference=None, **keys) -> "RiskPoolPolicy":
+        """Candidates: the best responses of Theta_eps (eps = 0.1: all those of Theta_0.1). Posterior
+        grid: the grid of ``inference`` where given, else ``grid_points``, else Theta_grid_step,
+        else Theta_0.1 (BayesInference's default); ``grid_points`` / ``grid_step`` given together
+        with ``inference`` must match its grid."""
+        spec = spec if spec is not None else GameSpec()
+        grid_points_per_side(eps, "algo.eps")
+        if grid_points is not None:
+            grid = check_theta(torch.as_tensor(grid_points, dtype=torch.float64), "algo.grid_points").reshape(-1, 2)
+        elif grid_step is not None:
+            grid = theta_grid(grid_step, name="algo.grid_step")
+        else:
+            grid = None
+        if inference is not None:
+            inference_grid = inference_posterior_grid(inference)
+            if grid is not None:
+                check_same_grid(grid, inference_grid)
+            grid = inference_grid
+        if grid is None:
+            grid = theta_grid(DEFAULT_GRID_STEP)
+        points = theta_grid(eps)
+        tables = cached("best_responses", (spec.to_dict(), points), lambda: best_responses(points, spec).policy, cache_dir)
+        regret = g_regret_table(grid, tables, spec, cache_dir)
+        return cls(grid, points, tables, regret, spec, rule=rule, level=level, update=update, **keys)
+
+    def extra_repr(self) -> str:
+        level = f", level={self.level}" if self.rule == "minimax" else ""
+        return f"rule={self.rule!r}{level}, update={self.update!r}, K={len(self.grid)}, P={len(self.points)}"
+
+    # --- checks --------------------------------------------------------------
+    def check_inference(self, inference) -> None:
+        """Refuse an inference module whose posterior grid is not this policy's regret-table grid."""
+        check_same_grid(self.grid, inference_posterior_grid(inference))
+
+    # --- the rule ------------------------------------------------------------
+    @property
+    def candidate_tables(self) -> torch.Tensor:
+        return self.tables
+
+    def scores(self, posterior: torch.Tensor) -> torch.Tensor:
+        """Each candidate's score under each row's posterior (N, P): expected or credible-worst regret."""
+        posterior = check_posterior(posterior, self.posterior_size, self.posterior_key).to(self.regret.device)
+        posterior = posterior.reshape(-1, self.posterior_size)
+        if self.rule == "risk":
+            return expected_regret(posterior, self.regret)
+        return credible_worst_regret(posterior, self.regret, self.level)
+
+    def pick(self, posterior: torch.Tensor) -> torch.Tensor:
+        """Index of the candidate played under each row's posterior (N,)."""
+        return pick_min_rows(self.scores(posterior))
+
+    def choose(self, inferred: TensorDictBase) -> torch.Tensor:
+        posterior = inferred.get(self.posterior_key, None)
+        if posterior is None:
+            raise KeyError(f"{type(self).__name__} acts on the posterior: '{self.posterior_key}' is missing "
+                           "(use an inference module that has one, e.g. inference=bayes)")
+        return self.pick(posterior)
+
+    def action_table(self, theta: torch.Tensor) -> torch.Tensor:
+        """What the rule plays when the posterior is certain: all mass on the grid point nearest
+        each theta (N, 2). The evaluator and the env path use the posterior instead."""
+        nearest = nearest_grid_index(check_theta(theta).to(self.grid.device), self.grid)
+        certain = torch.nn.functional.one_hot(nearest, len(self.grid)).to(torch.float64)
+        return self.tables[self.pick(certain)]
+
+    # --- the TorchRL path ----------------------------------------------------
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        C = self.spec.num_cells
+        state = tensordict.get("x_cell") * C + tensordict.get("y_cell")
+        batch = state.shape
+        posterior = tensordict.get(self.posterior_key, None)
+        if posterior is None:
+            raise KeyError(f"{type(self).__name__} reads '{self.posterior_key}' (written by ThetaTransform for an "
+                           "inference module with a posterior, e.g. BayesInference); it is not in the tensordict")
+        posterior = posterior.reshape(-1, posterior.shape[-1])
+        state = state.reshape(-1)
+        choice = self._choice(tensordict, posterior, len(state))
+        tensordict.set(self.action_key, self.tables[choice, state.to(self.tables.device)].reshape(batch))
+        return tensordict
+
+    def _choice(self, tensordict: TensorDictBase, posterior: torch.Tensor, n: int) -> torch.Tensor:
+        """The candidate of each row now: chosen afresh every step ("step"), or at an episode's
+        first step and then held ("episode")."""
+        if self.update == "step":
+            return self.pick(posterior)
+        x_action = tensordict.get("x_action", None)
+        fresh = (torch.ones(n, dtype=torch.bool, device=posterior.device) if x_action is None
+                 else x_action.reshape(-1).to(posterior.device) < 0)
+        if self._held is None or self._held.shape != (n,) or self._held.device != posterior.device:
+            fresh = torch.ones(n, dtype=torch.bool, device=posterior.device)
+            self._held = torch.zeros(n, dtype=torch.long, device=posterior.device)
+        if fresh.any():
+            self._held[fresh] = self.pick(posterior[fresh]).to(self._held.device)
+        return self._held.clone()
+
+
+def inference_posterior_grid(inference) -> torch.Tensor:
+    """The grid (K, 2) of an inference module's posterior; a clear error for a module without one."""
+    grid = getattr(inference, "grid", None)
+    if getattr(inference, "posterior_size", None) is None or grid is None:
+        raise ValueError(f"a posterior policy needs an inference module with a posterior over a grid "
+                         f"(e.g. inference=bayes); {type(inference).__name__} has none")
+    return grid.to(torch.float64).cpu()
+
+
+def check_same_grid(grid: torch.Tensor, inference_grid: torch.Tensor, tol: float = 1e-12) -> None:
+    """Refuse a regret table whose grid differs from the inference module's (size, order or points)."""
+    grid, inference_grid = grid.to(torch.float64).cpu(), inference_grid.to(torch.float64).cpu()
+    if grid.shape != inference_grid.shape:
+        raise ValueError(f"the regret table's grid has {len(grid)} points but the inference module's posterior has "
+                         f"{len(inference_grid)}: build the policy on the inference grid (algo grid_step / grid_points "
+                         "must match inference.grid_step / grid_points)")
+    gap = (grid - inference_grid).abs().amax().item()
+    if gap > tol:
+        raise ValueError(f"the regret table's grid differs from the inference module's (largest gap {gap:.3g}; same size, "
+                         "other points or order): build the policy on the inference grid")
+
+
+class MinimaxPoolPolicy(RiskPoolPolicy):
+    """:class:`RiskPoolPolicy` whose rule is ``"minimax"``: the candidate of least worst regret
+    over the posterior's credible set of mass ``level``."""
+
+    default_rule = "minimax"
