@@ -32,31 +32,42 @@ def curve_figure(runs: dict[str, ProtocolResults], what: str = "total_reward"):
     for ax, stat in zip(axes, ("worst case over types", "average over types")):
         _episode_axis(ax, max(r.episodes for r in runs.values()))
         ax.set_title(f"{what.replace('_', ' ')}: {stat}")
-    axes[0].legend(fontsize=8)
+    # one legend below both panels: with a whole sweep's algorithms it would hide the curves
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncols=min(len(labels), 4), fontsize=8)
     return fig
 
 
-def heatmap_figure(runs: dict[str, ProtocolResults], what: str = "total_reward", episode: int | None = None):
-    """Heat maps over theta_test (theta_1 down, theta_2 across) at one episode (default: the last),
-    of the run-mean total reward, regret or inference error."""
+def heatmap_figure(runs: dict[str, ProtocolResults], what: str = "total_reward", episode: int | None = None,
+                   max_columns: int = 4):
+    """Heat maps over theta_test (theta_1 down, theta_2 across) at one episode (default: each run's last),
+    of the run-mean total reward, regret or inference error; one panel per algorithm on a shared colour
+    scale, wrapped into rows of at most ``max_columns`` panels (a whole sweep stays legible)."""
     names = list(runs)
-    fig, axes = plt.subplots(1, len(names), figsize=(3.6 * len(names), 3.4), constrained_layout=True, squeeze=False)
+    columns = max(1, min(len(names), max_columns))
+    rows = -(-len(names) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(3.6 * columns, 3.4 * rows), constrained_layout=True,
+                             squeeze=False)
     values = {}
     for name, res in runs.items():
         e = (episode or res.episodes) - 1
         data = {"total_reward": res.totals, "regret": res.regret, "inference_error": res.inference_error}[what]
         values[name] = data[:, :, e].mean(1).numpy()
     vmin, vmax = min(v.min() for v in values.values()), max(v.max() for v in values.values())
-    for ax, name in zip(axes[0], names):
+    for ax, name in zip(axes.flat, names):
         res = runs[name]
         n = int(round(len(res.types) ** 0.5))
-        lo, hi = float(res.types.min()), float(res.types.max())
+        # cells centred on the grid's types: the extent reaches half a step beyond the extreme ones
+        half = (float(res.types.max()) - float(res.types.min())) / max(n - 1, 1) / 2
+        lo, hi = float(res.types.min()) - half, float(res.types.max()) + half
         im = ax.imshow(values[name].reshape(n, n), origin="lower", extent=(lo, hi, lo, hi), vmin=vmin, vmax=vmax,
                        cmap="viridis" if what == "total_reward" else "magma_r")
         ax.set_title(name, fontsize=9)
         ax.set_xlabel(r"$\theta_2$")
         ax.set_ylabel(r"$\theta_1$")
-    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.85, label=what.replace("_", " "))
+    for ax in list(axes.flat)[len(names):]:
+        ax.set_visible(False)
+    fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.85, label=what.replace("_", " "))
     return fig
 
 
