@@ -40,7 +40,7 @@ def curve_figure(runs: dict[str, ProtocolResults], what: str = "total_reward"):
 
 def heatmap_figure(runs: dict[str, ProtocolResults], what: str = "total_reward", episode: int | None = None,
                    max_columns: int = 4):
-    """Heat maps over theta_test (theta_1 down, theta_2 across) at one episode (default: each run's last),
+    """Heat maps over theta_test (theta_1 up, theta_2 across) at one episode (default: each run's last),
     of the run-mean total reward, regret or inference error; one panel per algorithm on a shared colour
     scale, wrapped into rows of at most ``max_columns`` panels (a whole sweep stays legible)."""
     names = list(runs)
