@@ -9,27 +9,32 @@ something was trained, results.npz (total reward and theta_e per type, run and e
 summary.json and PNG figures.
 """
 
+import time
+
 import hydra
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 
 from rp_torchrl.algos import check_policy
-from rp_torchrl.run import make_context, save_outputs
 from rp_torchrl.evaluation import check_compatible, run_protocol
+from rp_torchrl.run import check_config, make_context, save_outputs
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig) -> dict:
     # Every component is built (and checked) before any work starts.
-    ctx = make_context(cfg)
+    check_config(cfg)
     spec = instantiate(cfg.env)
     # (_partial_: Hydra would turn the spec into a config if passed through instantiate itself)
     inference = instantiate(cfg.inference, _partial_=True)(spec=spec)
     protocol = instantiate(cfg.eval)
     check_compatible(protocol.mode, inference)
+    ctx = make_context(cfg)
 
     # Training phase: psi <- TRAINING(Theta_train)
+    started = time.perf_counter()
     psi = check_policy(instantiate(cfg.algo.train, _partial_=True)(spec=spec, ctx=ctx))
+    train_time = time.perf_counter() - started
     if hasattr(psi, "check_inference"):  # policies that read the inference module's output beyond theta_t
         psi.check_inference(inference)
 
@@ -37,7 +42,7 @@ def main(cfg: DictConfig) -> dict:
     bar = ctx.progress_bar(protocol.episodes, f"test phase ({protocol.mode})")
     results = run_protocol(psi, inference.to(ctx.device), spec, protocol, seed=cfg.seed, device=ctx.device,
                            progress=lambda e: bar.update(1), log=ctx.log)
-    summary = save_outputs(ctx, cfg.algo.name, results, {"algo": cfg.algo.name})
+    summary = save_outputs(ctx, cfg.algo.name, results, {"algo": cfg.algo.name, "train_time_s": round(train_time, 2)})
     ctx.close()
     return summary
 

@@ -108,25 +108,33 @@ def check_device(device: str) -> torch.device:
     return torch.device(device)
 
 
+LOGGER_BACKENDS = ("tensorboard", "csv", "")
+
+
+def check_config(cfg: DictConfig) -> torch.device:
+    """The run-level fields (device, seed, logger) and the algo's own sizes, before any work."""
+    device = check_device(cfg.device)
+    if not isinstance(cfg.seed, int) or isinstance(cfg.seed, bool):
+        raise ValueError(f"seed must be an integer; got {cfg.seed!r}")
+    if cfg.logger.backend not in LOGGER_BACKENDS:
+        raise ValueError(f"logger.backend must be one of {LOGGER_BACKENDS}; got {cfg.logger.backend!r}")
+    if "eps" in cfg.algo:
+        from .game.spec import grid_points_per_side
+
+        grid_points_per_side(cfg.algo.eps, "algo.eps")
+    return device
+
+
 def make_context(cfg: DictConfig) -> RunContext:
     """Check the run-level config, seed everything, open the logger in Hydra's run folder."""
     from hydra.core.hydra_config import HydraConfig
     from torchrl.record.loggers import get_logger
 
-    device = check_device(cfg.device)
-    if not isinstance(cfg.seed, int) or isinstance(cfg.seed, bool):
-        raise ValueError(f"seed must be an integer; got {cfg.seed!r}")
-    if "eps" in cfg.algo:
-        from .game.spec import grid_points_per_side
-
-        grid_points_per_side(cfg.algo.eps, "algo.eps")
+    device = check_config(cfg)
     torch.manual_seed(cfg.seed)
     # Absolute paths: with several jobs in one process a relative log dir can lose events.
     output_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
     backend = cfg.logger.backend
-    allowed = ("tensorboard", "csv", "")
-    if backend not in allowed:
-        raise ValueError(f"logger.backend must be one of {allowed}; got {backend!r}")
     logger = get_logger(backend, logger_name=str(output_dir / "tensorboard"), experiment_name=str(cfg.algo.name)) if backend else None
     if logger is not None and backend == "tensorboard":
         logger.log_hparams(flat_hparams(cfg))

@@ -1,0 +1,178 @@
+"""train.py as a user runs it: every config composes, a run leaves its outputs, seeds reproduce,
+bad config fails before any work, sweeps run through joblib and submitit, and the two
+evaluation modes agree."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.errors import InstantiationException
+from hydra.utils import get_method, instantiate
+
+from rp_torchrl.evaluation import EvalConfig, run_protocol
+from rp_torchrl.game import GameSpec
+from rp_torchrl.inference import MCEIRLInference
+from rp_torchrl.policies import PoolPolicy
+from rp_torchrl.run import check_config
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = ROOT / "conf"
+TINY = ["eval.type_step=2", "eval.runs=1", "eval.episodes=2", "progress=false"]
+
+
+def options(group: str) -> list[str]:
+    return sorted(p.stem for p in (CONF / group).glob("*.yaml"))
+
+
+def compose_config(*overrides):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides))
+
+
+def train(tmp_path, *overrides, sweep=False, check=True):
+    """Run train.py in a subprocess (as a user would) with a private cache; returns the process."""
+    env = {**os.environ, "RP_TORCHRL_CACHE": str(tmp_path / "cache"), "PYTHONUNBUFFERED": "1"}
+    where = f"hydra.sweep.dir={tmp_path / 'sweep'}" if sweep else f"hydra.run.dir={tmp_path / 'run'}"
+    cmd = [sys.executable, str(ROOT / "train.py"), *(["-m"] if sweep else []), *overrides, where]
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    if check:
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc
+
+
+# ------------------------------------------------------------------ composition
+@pytest.mark.parametrize("algo", options("algo"))
+def test_every_algo_composes_with_every_inference_and_eval(algo):
+    for inference in options("inference"):
+        for eval_ in options("eval"):
+            cfg = compose_config(f"algo={algo}", f"inference={inference}", f"eval={eval_}")
+            spec = instantiate(cfg.env)
+            assert isinstance(spec, GameSpec)
+            instantiate(cfg.inference, _partial_=True)(spec=spec)
+            instantiate(cfg.eval)
+            assert callable(get_method(cfg.algo.train._target_))
+            assert cfg.algo.name
+            check_config(cfg)
+
+
+def test_algo_defaults_pick_their_inference_and_the_command_line_wins():
+    assert compose_config("algo=oracle").inference._target_.endswith("OracleInference")
+    assert compose_config("algo=rand").inference._target_.endswith("RandomInference")
+    assert compose_config("algo=oracle", "inference=bayes").inference._target_.endswith("BayesInference")
+    assert compose_config("algo=adaptpool", "algo.eps=0.5").algo.name == "adaptpool_0.5"
+
+
+@pytest.mark.parametrize("group", ["launcher", "logger", "env"])
+def test_other_groups_compose(group):
+    for option in options(group):
+        compose_config(f"{group}={option}")
+
+
+# ------------------------------------------------------------------ one run
+def test_a_run_leaves_everything_a_researcher_needs(tmp_path):
+    train(tmp_path, "algo=adaptpool_1", "logger=tensorboard", *TINY)
+    run = tmp_path / "run"
+    for name in [".hydra/config.yaml", "results.npz", "summary.json", "train.log", "figures/total_reward.png",
+                 "figures/inference_error.png", "figures/heatmap_total_reward.png"]:
+        assert (run / name).is_file(), name
+    results = np.load(run / "results.npz")
+    assert results["totals"].shape == (4, 1, 2) and results["thetas"].shape == (4, 1, 2, 2)
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["algo"] == "adaptpool_1" and set(summary["at_episode"]) == {"1"}
+    # TensorBoard: the per-episode evaluation curves and the figures
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = [EventAccumulator(str(p.parent)).Reload() for p in run.rglob("events.out.tfevents.*")]
+    scalars = {tag for acc in events for tag in acc.Tags()["scalars"]}
+    images = {tag for acc in events for tag in acc.Tags()["images"]}
+    assert {"eval/total_reward_worst", "eval/regret_avg", "eval/inference_error_avg"} <= scalars
+    assert "figures/total_reward" in images
+
+
+@pytest.mark.parametrize("mode", ["exact", "rollout"])
+def test_seeds_make_runs_reproducible(mode):
+    spec, policy = GameSpec(), PoolPolicy.from_grid(1.0, GameSpec())
+    cfg = EvalConfig(type_step=2.0, runs=3, episodes=2, mode=mode)
+    a, b, c = (run_protocol(policy, MCEIRLInference(spec, eta=0.01), spec, cfg, seed=s) for s in (3, 3, 4))
+    assert torch.equal(a.thetas, b.thetas) and torch.equal(a.totals, b.totals)
+    assert not torch.equal(a.thetas, c.thetas)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["eval.runs=0"], "eval.runs must be an integer >= 1"),
+    (["eval.episodes=-1"], "eval.episodes must be an integer >= 1"),
+    (["eval.type_step=0.3"], "eval.type_step must divide 2"),
+    (["algo=adaptpool", "algo.eps=0.3"], "algo.eps must divide 2"),
+    (["algo=adaptpool", "algo.eps=3"], "algo.eps must be in (0, 2]"),
+    (["inference=bayes", "inference.grid_points=[[2.0,0.0]]"], "inference.grid_points"),
+    (["inference=mce_irl", "inference.eta=0"], "inference.eta must be"),
+    (["env.gamma=1.0"], "game.gamma must be in [0, 1)"),
+    (["env.fruit_cells=[4,30]"], "game.fruit_cells[1] must be a cell index in 0..24"),
+    (["device=tpu"], "device must be one of"),
+    (["logger.backend=wandb2"], "logger.backend must be one of"),
+    (["inference=bayes", "inference.update_every=step"], "eval.mode=exact needs an inference module"),
+])
+def test_bad_config_is_refused_before_any_work(overrides, message):
+    cfg = compose_config(*overrides)
+    # (Hydra wraps an error raised inside a target in an InstantiationException, message included)
+    with pytest.raises((ValueError, InstantiationException)) as err:
+        check_config(cfg)
+        spec = instantiate(cfg.env)
+        inference = instantiate(cfg.inference, _partial_=True)(spec=spec)
+        protocol = instantiate(cfg.eval)
+        from rp_torchrl.evaluation import check_compatible
+
+        check_compatible(protocol.mode, inference)
+    assert message in str(err.value)
+
+
+def test_unknown_algo_and_bad_values_fail_on_the_command_line_without_writing_results(tmp_path):
+    proc = train(tmp_path, "algo=adaptpool_9", *TINY, check=False)
+    assert proc.returncode != 0 and "adaptpool_0.25" in proc.stderr  # Hydra lists the available options
+    proc = train(tmp_path, *TINY, "eval.runs=0", check=False)  # the last override wins
+    assert proc.returncode != 0 and "eval.runs must be an integer >= 1" in proc.stderr
+    assert not list(tmp_path.rglob("results.npz"))
+
+
+# ------------------------------------------------------------------ sweeps
+@pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
+def test_a_two_job_sweep_runs_through_the_launcher(tmp_path, launcher):
+    train(tmp_path, f"launcher={launcher}", "algo=adaptpool_1,oracle", "logger=tensorboard", *TINY, sweep=True)
+    jobs = sorted(p.name for p in (tmp_path / "sweep").iterdir() if (p / "results.npz").exists())
+    assert jobs == ["0_adaptpool_1", "1_oracle"]
+    # side by side in TensorBoard: each job has its own event files under the sweep
+    sweep = tmp_path / "sweep"
+    assert {p.relative_to(sweep).parts[0] for p in sweep.rglob("events.out.tfevents.*")} == set(jobs)
+
+
+# ------------------------------------------------------------------ exact == rollout
+def _agree(policy, seed_exact=0, seed_rollout=1):
+    spec = GameSpec()
+    cfg = dict(type_step=1.0, runs=24, episodes=3)
+    exact = run_protocol(policy, MCEIRLInference(spec, eta=0.01), spec, EvalConfig(**cfg, mode="exact"), seed=seed_exact)
+    rollout = run_protocol(policy, MCEIRLInference(spec, eta=0.01), spec, EvalConfig(**cfg, mode="rollout"), seed=seed_rollout)
+    # per type and episode: run-means of the two modes, with their standard errors
+    a, b = exact.totals.mean(1), rollout.totals.mean(1)
+    se = ((exact.totals.var(1) + rollout.totals.var(1)) / cfg["runs"]).sqrt()
+    z = (a - b) / se.clamp_min(1e-9)
+    # every (type, episode) within 4.5 standard errors, and the pooled difference within 4
+    assert z.abs().max() < 4.5, z
+    assert abs(float(z.sum() / z.numel() ** 0.5)) < 4
+    return exact, rollout
+
+
+def test_exact_and_rollout_modes_agree_for_adaptpool():
+    _agree(PoolPolicy.from_grid(0.25, GameSpec()))
+
+
+def test_exact_and_rollout_modes_agree_for_adaptdqn():
+    from rp_torchrl.policies.dqn import AdaptDQNPolicy, make_q_network
+
+    torch.manual_seed(0)
+    _agree(AdaptDQNPolicy(make_q_network(GameSpec()), GameSpec()))
