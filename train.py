@@ -39,9 +39,8 @@ def main(cfg: DictConfig) -> dict:
         psi.check_inference(inference)
 
     # Test phase: for each theta_test, run and episode e: theta_e <- INFERENCE(O), act with psi(., theta_e)
-    bar = ctx.progress_bar(protocol.episodes, f"test phase ({protocol.mode})")
     results = run_protocol(psi, inference.to(ctx.device), spec, protocol, seed=cfg.seed, device=ctx.device,
-                           progress=lambda e: bar.update(1), log=ctx.log)
+                           progress_bar=ctx.progress_bar, log=ctx.log, cache_dir=ctx.cache_dir)
     summary = save_outputs(ctx, cfg.algo.name, results, {"algo": cfg.algo.name, "train_time_s": round(train_time, 2)})
     ctx.close()
     return summary

@@ -160,7 +160,8 @@ def _agree(policy, seed_exact=0, seed_rollout=1):
     # per type and episode: run-means of the two modes, with their standard errors
     a, b = exact.totals.mean(1), rollout.totals.mean(1)
     se = ((exact.totals.var(1) + rollout.totals.var(1)) / cfg["runs"]).sqrt()
-    z = (a - b) / se.clamp_min(1e-9)
+    # (a floor on the error: where y never meets x or a fruit both modes give ~0 with ~0 spread)
+    z = (a - b) / se.clamp_min(0.05)
     # every (type, episode) within 4.5 standard errors, and the pooled difference within 4
     assert z.abs().max() < 4.5, z
     assert abs(float(z.sum() / z.numel() ** 0.5)) < 4
@@ -176,3 +177,20 @@ def test_exact_and_rollout_modes_agree_for_adaptdqn():
 
     torch.manual_seed(0)
     _agree(AdaptDQNPolicy(make_q_network(GameSpec()), GameSpec()))
+
+
+def test_the_inference_pass_is_shared_through_the_cache(tmp_path):
+    """A policy that reads only theta_t gets the same results from the cached inference pass,
+    and a second policy on the same protocol reuses it (one cache file)."""
+    spec = GameSpec()
+    cfg = EvalConfig(type_step=1.0, runs=3, episodes=4)
+    pool1, pool025 = PoolPolicy.from_grid(1.0, spec), PoolPolicy.from_grid(0.25, spec)
+    live = run_protocol(pool1, MCEIRLInference(spec, eta=0.01), spec, cfg, seed=2)
+    cached_1 = run_protocol(pool1, MCEIRLInference(spec, eta=0.01), spec, cfg, seed=2, cache_dir=tmp_path)
+    cached_2 = run_protocol(pool025, MCEIRLInference(spec, eta=0.01), spec, cfg, seed=2, cache_dir=tmp_path)
+    assert torch.equal(live.thetas, cached_1.thetas) and torch.equal(live.totals, cached_1.totals)
+    assert torch.equal(cached_1.thetas, cached_2.thetas)
+    assert len(list(tmp_path.glob("inference_pass-*.pt"))) == 1
+    # another step size is another inference pass
+    run_protocol(pool1, MCEIRLInference(spec, eta=0.02), spec, cfg, seed=2, cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("inference_pass-*.pt"))) == 2

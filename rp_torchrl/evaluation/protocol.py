@@ -28,7 +28,7 @@ from ..game.sampling import PartnerSampler
 from ..game.soft_bellman import soft_bellman_policy
 from ..game.solvers import episode_return
 from ..game.spec import GameSpec, grid_points_per_side, theta_grid
-from ..game.tables import best_responses
+from ..game.tables import best_responses, cached
 from ..inference.base import TypeInference
 from ..policies.base import TypeConditionedPolicy
 from .results import ProtocolResults
@@ -71,14 +71,51 @@ def _inferred(inference: TypeInference, state: TensorDict) -> TensorDict:
     return out
 
 
+def _inference_pass(inference: TypeInference, spec: GameSpec, types: torch.Tensor, type_idx: torch.Tensor, episodes: int,
+                    seed: int, sample_rows: int, on_episode: Callable[[int, TensorDict], None]) -> None:
+    """The test phase seen from the inference module: a fresh partner per row, then per episode
+    ``on_episode(e, inferred)`` with what the module emits at the episode's start, then x's
+    sampled episode (x ignores y) and the module's update."""
+    device, N, T = types.device, len(type_idx), spec.horizon
+    generator = torch.Generator(device=device).manual_seed(seed)
+    partner = PartnerSampler(soft_bellman_policy(types, spec).policy, spec)
+    everyone = torch.ones(N, dtype=torch.bool, device=device)
+    state = inference.new_partner(inference.init_state(N, device), everyone, types[type_idx])
+    # x's episodes are i.i.d. given its type (it always restarts and ignores y): draw several
+    # at once, compactly stored, and feed them one by one.
+    per_draw = max(1, min(episodes, sample_rows // N))
+    for e in range(episodes):
+        on_episode(e, _inferred(inference, state))
+        j = e % per_draw
+        if j == 0:
+            n_draw = min(per_draw, episodes - e)
+            cells, acts = partner.sample(type_idx.repeat_interleave(n_draw, 0), generator, dtype=torch.uint8)
+            drawn = (cells.view(N, n_draw, T), acts.view(N, n_draw, T))
+        x_cells, x_actions = (x[:, j].long() for x in drawn)
+        state = inference.start_episode(state, everyone)
+        state = inference.observe_episode(state, x_cells, x_actions)
+        state = inference.end_episode(state, everyone)
+
+
+def _inference_key(inference: TypeInference, spec: GameSpec, types, runs, episodes, seed, per_draw, device) -> tuple:
+    """Everything the inference pass depends on (and nothing about the policy)."""
+    return (type(inference).__qualname__, inference.extra_repr(), tuple(inference.state_dict().items()), spec.to_dict(),
+            types.cpu(), runs, episodes, seed, per_draw, torch.device(device).type)
+
+
 @torch.no_grad()
 def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: GameSpec, cfg: EvalConfig,
-                 seed: int = 0, device="cpu", progress: Callable[[int], None] | None = None,
-                 log: Callable[[dict, int], None] | None = None, sample_rows: int = 100_000) -> ProtocolResults:
-    """Run the protocol; ``progress(e)`` after each episode, ``log(curves_at_e, e)`` likewise.
+                 seed: int = 0, device="cpu", progress_bar: Callable[[int, str], object] | None = None,
+                 log: Callable[[dict, int], None] | None = None, sample_rows: int = 100_000,
+                 cache_dir=None) -> ProtocolResults:
+    """Run the protocol; ``log(curves_at_e, e)`` after each episode e.
 
+    ``progress_bar(total, desc)`` makes a bar with ``update()`` (e.g. RunContext.progress_bar).
     ``sample_rows`` bounds how many x episodes the exact mode samples at once (memory:
-    ``sample_rows * horizon * 2`` bytes)."""
+    ``sample_rows * horizon * 2`` bytes). In the exact mode the inference pass does not depend
+    on the policy: for a policy that reads only theta_t it is computed once per (inference
+    module, protocol, seed) and kept in ``cache_dir``, so the runs of a sweep share it.
+    """
     check_compatible(cfg.mode, inference)
     start = time.perf_counter()
     types = theta_grid(cfg.type_step, device=device)
@@ -91,27 +128,21 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
     totals = torch.empty(N, E, dtype=torch.float64, device=device)
     thetas = torch.empty(N, E, 2, dtype=torch.float64, device=device)
     curves = _CurveLogger(optimal_G, types, K, R, log)
+    bar = (lambda total, desc: progress_bar(total, desc)) if progress_bar is not None else (lambda total, desc: None)
 
     if cfg.mode == "exact":
-        generator = torch.Generator(device=device).manual_seed(seed)
-        partner = PartnerSampler(soft_bellman_policy(types, spec).policy, spec)
         returns = ExpectedReturns(mdps, T)
-        everyone = torch.ones(N, dtype=torch.bool, device=device)
-        state = inference.new_partner(inference.init_state(N, device), everyone, types[type_idx])
-        last_theta, last_G = None, None
-        # x's episodes are i.i.d. given its type (it always restarts and ignores y), so several
-        # episodes are drawn at once: the per-step cost of sampling is mostly fixed overhead.
-        per_draw = max(1, min(E, sample_rows // N))
-        episodes_drawn = None
-        for e in range(E):
-            inferred = _inferred(inference, state)
+        last = {}
+
+        def score(e: int, inferred: TensorDict) -> None:
+            """totals[:, e]: G at the true type of the table played in episode e."""
             theta_e = inferred["theta_t"].to(torch.float64)
             G = torch.empty(N, dtype=torch.float64, device=device)
             # rows whose estimate (and so policy) did not change keep their G
-            changed = torch.ones(N, dtype=torch.bool, device=device) if last_theta is None else (
-                (theta_e != last_theta).any(-1) | (inference.posterior_size is not None))
-            if not changed.all():
-                G[~changed] = last_G[~changed]
+            changed = torch.ones(N, dtype=torch.bool, device=device)
+            if last and "theta_posterior" not in inferred.keys():
+                changed = (theta_e != last["theta"]).any(-1)
+                G[~changed] = last["G"][~changed]
             if changed.any():
                 rows = changed.nonzero()[:, 0]
                 sub = inferred[rows]
@@ -120,20 +151,42 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
                 else:
                     G[rows] = returns.of_tables(type_idx[rows], policy.episode_tables(sub))
             totals[:, e], thetas[:, e] = G, theta_e
-            last_theta, last_G = theta_e, G
-            j = e % per_draw
-            if j == 0:
-                n_draw = min(per_draw, E - e)
-                cells, acts = partner.sample(type_idx.repeat_interleave(n_draw, 0), generator, dtype=torch.uint8)
-                episodes_drawn = (cells.view(N, n_draw, T), acts.view(N, n_draw, T))
-            x_cells, x_actions = (x[:, j].long() for x in episodes_drawn)
-            state = inference.start_episode(state, everyone)
-            state = inference.observe_episode(state, x_cells, x_actions)
-            state = inference.end_episode(state, everyone)
+            last.update(theta=theta_e, G=G)
             curves(totals, thetas, e)
-            if progress is not None:
-                progress(e + 1)
+
+        per_draw = max(1, min(E, sample_rows // N))
+        reads_posterior = "theta_posterior" in getattr(policy, "in_keys", [])
+        if reads_posterior or cache_dir is None:
+            progress = bar(E, "test phase (exact)")
+
+            def on_episode(e, inferred):
+                score(e, inferred)
+                if progress is not None:
+                    progress.update(1)
+
+            _inference_pass(inference, spec, types, type_idx, E, seed, sample_rows, on_episode)
+        else:
+            def compute():
+                progress = bar(E, "test phase: inference (exact)")
+                out = torch.empty(N, E, 2, dtype=torch.float64, device=device)
+
+                def collect(e, inferred):
+                    out[:, e] = inferred["theta_t"]
+                    if progress is not None:
+                        progress.update(1)
+
+                _inference_pass(inference, spec, types, type_idx, E, seed, sample_rows, collect)
+                return out.cpu()
+
+            key = _inference_key(inference, spec, types, R, E, seed, per_draw, device)
+            inferred_thetas = cached("inference_pass", key, compute, cache_dir).to(device)
+            progress = bar(E, "test phase: returns (exact)")
+            for e in range(E):
+                score(e, TensorDict(theta_t=inferred_thetas[:, e], batch_size=[N]))
+                if progress is not None:
+                    progress.update(1)
     else:
+        progress = bar(E, "test phase (rollout)")
         env = TransformedEnv(GatheringEnv(spec, batch_size=N, theta=types[type_idx], seed=seed, device=device),
                              ThetaTransform(inference))
         td = env.reset()
@@ -148,7 +201,7 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
             totals[:, e] = total
             curves(totals, thetas, e)
             if progress is not None:
-                progress(e + 1)
+                progress.update(1)
 
     return ProtocolResults(types=types.cpu(), totals=totals.reshape(K, R, E).cpu(), thetas=thetas.reshape(K, R, E, 2).cpu(),
                            optimal=optimal_G.cpu(), mode=cfg.mode, wall_time=time.perf_counter() - start)

@@ -7,6 +7,7 @@ These are the expensive, reusable computations of the protocol (FixedMM / FixedB
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import logging
 import os
@@ -88,7 +89,7 @@ def cached(name: str, key: tuple, compute: Callable[[], object], cache_dir: str 
     """``compute()`` once per ``key``, stored under ``cache_dir/name-<digest>.pt``; None disables the cache.
 
     The file is written to a temporary name and renamed, so parallel jobs of a sweep never
-    read a half-written table.
+    read a half-written table, and a lock file makes them compute it once.
     """
     if cache_dir is None:
         return compute()
@@ -96,9 +97,19 @@ def cached(name: str, key: tuple, compute: Callable[[], object], cache_dir: str 
     if path.exists():
         log.debug("cache hit %s", path)
         return torch.load(path, weights_only=False)
-    value = compute()
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".tmp{os.getpid()}")
-    torch.save(value, tmp)
-    os.replace(tmp, path)
-    return value
+    # One computation per entry even when the jobs of a parallel sweep ask at once: the first
+    # takes the lock and computes, the others wait and then read its file.
+    with open(path.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if path.exists():
+                return torch.load(path, weights_only=False)
+            log.info("computing %s (cached in %s)", name, path.parent)
+            value = compute()
+            tmp = path.with_suffix(f".tmp{os.getpid()}")
+            torch.save(value, tmp)
+            os.replace(tmp, path)
+            return value
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
