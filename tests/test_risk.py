@@ -324,3 +324,17 @@ def test_hydra_algos_select_bayes_and_build_the_policy(tmp_path):
         cfg = compose("config", overrides=["algo=adaptpool_risk", "inference=mce_irl"])
         with pytest.raises(ValueError, match="inference=bayes"):
             instantiate(cfg.algo.train, _partial_=True)(spec=SPEC, ctx=RunContext(output_dir=tmp_path))
+
+
+def test_rollout_and_exact_protocols_agree_within_monte_carlo_error(cache):
+    """Three episodes (the prior, then posteriors that differ run by run): at every type and
+    episode the mean total of the sampled TorchRL pipeline and that of the exact evaluator agree
+    within 4.5 standard errors of their difference."""
+    policy = RiskPoolPolicy.from_grids(1.0, eps=EPS, spec=SPEC, cache_dir=cache)
+    cfg = dict(type_step=1.0, runs=48, episodes=3)
+    exact = run_protocol(policy, BayesInference(SPEC, grid_step=1.0), SPEC, EvalConfig(**cfg), seed=0)
+    rollout = run_protocol(policy, BayesInference(SPEC, grid_step=1.0), SPEC, EvalConfig(**cfg, mode="rollout"), seed=0)
+    R = cfg["runs"]
+    standard_error = (rollout.totals.var(1) / R + exact.totals.var(1) / R).sqrt()
+    gap = (rollout.totals.mean(1) - exact.totals.mean(1)).abs()
+    assert (gap <= 4.5 * standard_error + 1e-6).all(), (gap, standard_error)
