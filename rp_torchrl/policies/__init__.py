@@ -12,3 +12,7 @@ from .risk import (MinimaxPoolPolicy, RiskPoolPolicy, credible_order, credible_s
 
 __all__ += ["MinimaxPoolPolicy", "RiskPoolPolicy", "credible_order", "credible_set", "credible_worst_regret",
             "expected_regret", "g_regret_table", "pick_min_rows"]
+
+from .dqn import AdaptDQNPolicy, make_exploration_policy, make_q_network, make_qvalue_actor
+
+__all__ += ["AdaptDQNPolicy", "make_exploration_policy", "make_q_network", "make_qvalue_actor"]

@@ -1,0 +1,224 @@
+"""AdaptDQN: one type-conditioned Q-network ``Q(s, theta_t, .)`` for every partner type (SPEC.md).
+
+The network reads the augmented observation of SPEC.md, one-hot(x) (25), one-hot(y) (25) and
+theta_t (2), 52 floats, through hidden layers 64, 32, 16 with LeakyReLU(0.1) to a linear output of
+the 5 action values. It is built from TorchRL parts: :class:`torchrl.modules.MLP` for the network,
+:class:`~torchrl.modules.QValueActor` for the greedy action and
+:class:`~torchrl.modules.EGreedyModule` for exploration during training.
+
+The network may predict scaled values ``scale * Q`` (training uses ``scale = 1 - gamma``, which
+SPEC.md allows): a positive factor changes no greedy action.
+
+Training lives in :mod:`rp_torchrl.policies.dqn_training`; this module holds what a trained
+network needs at test time: :class:`AdaptDQNPolicy` and the checkpoint helpers.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torch import nn
+from torchrl.data import Categorical
+from torchrl.modules import MLP, EGreedyModule, QValueActor, QValueModule
+
+from ..game.spec import NUM_ACTIONS, GameSpec
+from .base import TypeConditionedPolicy
+
+HIDDEN_SIZES: tuple[int, ...] = (64, 32, 16)  # SPEC.md
+NEGATIVE_SLOPE = 0.1  # SPEC.md: LeakyReLU(0.1)
+CHECKPOINT_FORMAT = "rp_torchrl.adapt_dqn/1"
+
+
+def observation_size(spec: GameSpec) -> int:
+    """Length of the augmented observation: one-hot(x), one-hot(y), theta_t (52 on the 5 x 5 grid)."""
+    return 2 * spec.num_cells + 2
+
+
+def architecture(spec: GameSpec | None = None, hidden_sizes=HIDDEN_SIZES, negative_slope: float = NEGATIVE_SLOPE) -> dict[str, Any]:
+    """The description of the network stored in a checkpoint and compared when one is loaded."""
+    spec = spec if spec is not None else GameSpec()
+    return {
+        "in_features": observation_size(spec),
+        "hidden_sizes": [int(h) for h in hidden_sizes],
+        "out_features": NUM_ACTIONS,
+        "activation": "LeakyReLU",
+        "negative_slope": float(negative_slope),
+    }
+
+
+def make_q_network(spec: GameSpec | None = None, hidden_sizes=HIDDEN_SIZES, negative_slope: float = NEGATIVE_SLOPE,
+                   device: torch.device | str | None = None) -> MLP:
+    """The Q-network of SPEC.md: Linear layers 52 -> 64 -> 32 -> 16 -> 5, LeakyReLU(0.1) between, linear output."""
+    arch = architecture(spec, hidden_sizes, negative_slope)
+    return MLP(
+        in_features=arch["in_features"],
+        out_features=arch["out_features"],
+        num_cells=list(arch["hidden_sizes"]),
+        activation_class=nn.LeakyReLU,
+        activation_kwargs={"negative_slope": arch["negative_slope"]},
+        device=device,
+    )
+
+
+def network_architecture(q_network: nn.Module) -> dict[str, Any]:
+    """Read the architecture description back from a network built by :func:`make_q_network`."""
+    linears = [m for m in q_network.modules() if isinstance(m, nn.Linear)]
+    slopes = {m.negative_slope for m in q_network.modules() if isinstance(m, nn.LeakyReLU)}
+    if not linears or len(slopes) > 1:
+        raise ValueError("expected an MLP of Linear layers with one LeakyReLU slope")
+    return {
+        "in_features": linears[0].in_features,
+        "hidden_sizes": [m.out_features for m in linears[:-1]],
+        "out_features": linears[-1].out_features,
+        "activation": "LeakyReLU",
+        "negative_slope": float(slopes.pop()) if slopes else None,
+    }
+
+
+def action_spec(spec: GameSpec | None = None, device=None) -> Categorical:
+    """The unbatched action spec of agent y (5 actions), as QValueActor and EGreedyModule want it."""
+    return Categorical(NUM_ACTIONS, shape=(), dtype=torch.long, device=device)
+
+
+def make_qvalue_actor(q_network: nn.Module, observation_key: str = "observation_aug", action_key: str = "action",
+                      device=None) -> QValueActor:
+    """Greedy actor: writes ``action_value`` (the network's output) and ``action`` = its argmax
+    (the first maximal action, i.e. the lowest index among exact ties)."""
+    return QValueActor(q_network, in_keys=[observation_key], spec=action_spec(device=device), action_key=action_key)
+
+
+def make_exploration_policy(actor: QValueActor, annealing_num_steps: int, eps_init: float = 1.0, eps_end: float = 0.01,
+                            action_key: str = "action", device=None) -> TensorDictSequential:
+    """The actor followed by epsilon-greedy exploration; epsilon falls linearly from ``eps_init`` to
+    ``eps_end`` over ``annealing_num_steps`` calls of ``policy[-1].step()``."""
+    egreedy = EGreedyModule(action_spec(device=device), eps_init=float(eps_init), eps_end=float(eps_end),
+                            annealing_num_steps=int(annealing_num_steps), action_key=action_key, device=device)
+    return TensorDictSequential(actor, egreedy)
+
+
+class AdaptDQNPolicy(TypeConditionedPolicy):
+    """``psi(s, theta_t) = argmax_a Q(s, theta_t, a)`` of a trained network (SPEC.md, AdaptDQN at test time).
+
+    Reads ``observation_aug`` (the 52 inputs that :class:`~rp_torchrl.envs.ThetaTransform`
+    writes) or, where it is absent, builds it from ``x_cell``, ``y_cell`` and ``theta_t``; writes
+    ``action_value`` (the network's output) and, through TorchRL's ``QValueModule``, ``action`` (its
+    argmax: the lowest action among exact ties) and ``chosen_action_value``.
+    """
+
+    def __init__(self, q_network: nn.Module, spec: GameSpec | None = None, observation_key: str = "observation_aug",
+                 table_chunk: int = 128, **keys):
+        super().__init__(spec, **keys)
+        arch = network_architecture(q_network)
+        if arch["in_features"] != observation_size(self.spec) or arch["out_features"] != NUM_ACTIONS:
+            raise ValueError(f"q_network must map {observation_size(self.spec)} inputs to {NUM_ACTIONS} action values; "
+                             f"got {arch['in_features']} -> {arch['out_features']}")
+        self.q_network = q_network
+        self.observation_key = observation_key
+        self.table_chunk = table_chunk  # types per block in action_table: (chunk * S, 64) floats at a time
+        # The greedy step is TorchRL's own: argmax of "action_value" (first maximum), "chosen_action_value".
+        self.greedy = QValueModule(spec=action_spec(), action_value_key="action_value",
+                                   out_keys=[self.action_key, "action_value", "chosen_action_value"])
+        self.out_keys = list(self.greedy.out_keys)
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.q_network.parameters()).device
+
+    def augmented_observation(self, x_cell: torch.Tensor, y_cell: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        """one-hot(x), one-hot(y), theta: the network's input (..., 52), in the network's dtype."""
+        C = self.spec.num_cells
+        w = self.q_network[0].weight
+        onehot_x = nn.functional.one_hot(x_cell.long(), C).to(w.dtype)
+        onehot_y = nn.functional.one_hot(y_cell.long(), C).to(w.dtype)
+        return torch.cat([onehot_x, onehot_y, theta.to(w.dtype)], -1)
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get(self.observation_key, None)
+        if obs is None:
+            obs = self.augmented_observation(tensordict.get("x_cell"), tensordict.get("y_cell"), tensordict.get(self.theta_key))
+        w = self.q_network[0].weight
+        values = self.q_network(obs.to(device=w.device, dtype=w.dtype))
+        tensordict.set("action_value", values)
+        return self.greedy(tensordict)
+
+    @torch.no_grad()
+    def q_values(self, theta: torch.Tensor) -> torch.Tensor:
+        """The network's output at every joint state for each type: (N, S, 5), ``s = x * C + y``.
+
+        The first layer acts on one-hot inputs, so its pre-activation at (x, y, theta) is
+        ``W[:, x] + W[:, C + y] + W[:, 2C:] @ theta + b``: a (S, H) table of the cell part, shared
+        by all types, plus one (H,) vector per type, instead of an (N * S, 52) x (52, H) product.
+        The remaining layers run on blocks of ``table_chunk`` types, activations in place.
+        """
+        return torch.cat(list(self._q_value_blocks(theta)), 0)
+
+    def _q_value_blocks(self, theta: torch.Tensor):
+        C, S = self.spec.num_cells, self.spec.num_states
+        layers = list(self.q_network.children())
+        first = layers[0]
+        W, b = first.weight, first.bias  # (H, 52), (H,)
+        theta = theta.reshape(-1, 2).to(device=W.device, dtype=W.dtype)
+        # cells[x * C + y] = W[:, x] + W[:, C + y] + b
+        cells = (W[:, :C].T[:, None, :] + W[:, C:2 * C].T[None, :, :] + b).reshape(S, -1)
+        type_part = theta @ W[:, 2 * C:].T  # (N, H)
+        for lo in range(0, len(theta), self.table_chunk):
+            h = (cells[None] + type_part[lo:lo + self.table_chunk, None, :]).reshape(-1, W.shape[0])
+            for layer in layers[1:]:
+                if isinstance(layer, nn.LeakyReLU):
+                    h = nn.functional.leaky_relu_(h, layer.negative_slope)
+                else:
+                    h = layer(h)
+            yield h.reshape(-1, S, h.shape[-1])
+
+    @torch.no_grad()
+    def action_table(self, theta: torch.Tensor) -> torch.Tensor:
+        """Greedy action at every joint state for each type, (N, S) int64 (lowest index among exact ties).
+
+        Repeated types are computed once (an evaluator's estimates often coincide).
+        """
+        theta = theta.reshape(-1, 2)
+        unique, inverse = torch.unique(theta, dim=0, return_inverse=True)
+        table = torch.cat([q.argmax(-1) for q in self._q_value_blocks(unique)], 0)
+        return table[inverse.to(table.device)]
+
+    def actions(self, state: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        C = self.spec.num_cells
+        state = state.to(self.device)
+        obs = self.augmented_observation(state // C, state % C, theta.to(self.device))
+        with torch.no_grad():
+            return self.q_network(obs).argmax(-1)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, spec: GameSpec | None = None, device: torch.device | str = "cpu",
+                        **kwargs) -> "AdaptDQNPolicy":
+        """The greedy policy of the network saved in a checkpoint of :class:`AdaptDQNTrainer`."""
+        ckpt = load_checkpoint_file(path, device)
+        spec = spec if spec is not None else GameSpec(**ckpt["game"]) if "game" in ckpt else GameSpec()
+        q_network = make_q_network(spec, ckpt["architecture"]["hidden_sizes"], ckpt["architecture"]["negative_slope"], device)
+        check_architecture(ckpt["architecture"], architecture(spec, ckpt["architecture"]["hidden_sizes"],
+                                                              ckpt["architecture"]["negative_slope"]))
+        q_network.load_state_dict(ckpt["q_network"])
+        return cls(q_network.eval(), spec, **kwargs)
+
+
+# ---------------------------------------------------------------------- checkpoints
+def load_checkpoint_file(path: str | Path, device: torch.device | str = "cpu") -> dict[str, Any]:
+    """Read a checkpoint dict and check that it is one of AdaptDQN's."""
+    ckpt = torch.load(path, map_location=device, weights_only=False)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise ValueError(f"{path} is not an AdaptDQN checkpoint (format {CHECKPOINT_FORMAT!r}); found {found!r}")
+    return ckpt
+
+
+def check_architecture(saved: dict[str, Any], expected: dict[str, Any]) -> None:
+    """Raise a ValueError naming every field where a checkpoint's architecture differs from the network's."""
+    diffs = [f"{k}: checkpoint has {saved.get(k)!r}, network has {expected.get(k)!r}"
+             for k in sorted(set(saved) | set(expected)) if saved.get(k) != expected.get(k)]
+    if diffs:
+        raise ValueError("checkpoint of another architecture: " + "; ".join(diffs))
