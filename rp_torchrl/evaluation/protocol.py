@@ -28,7 +28,7 @@ from ..game.sampling import PartnerSampler
 from ..game.soft_bellman import soft_bellman_policy
 from ..game.solvers import episode_return
 from ..game.spec import GameSpec, grid_points_per_side, theta_grid
-from ..game.tables import best_responses, cached
+from ..game.tables import best_responses, cached, cached_value_table
 from ..inference.base import TypeInference
 from ..policies.base import TypeConditionedPolicy
 from .results import ProtocolResults
@@ -131,7 +131,10 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
     bar = (lambda total, desc: progress_bar(total, desc)) if progress_bar is not None else (lambda total, desc: None)
 
     if cfg.mode == "exact":
-        returns = ExpectedReturns(mdps, T)
+        # With a cache, a pool's whole (type, member) table of G is computed once and shared
+        # (the posterior-aware policies build the same table for their regrets).
+        full = None if cache_dir is None else (lambda cands: cached_value_table(cands, types, spec, "G", cache_dir))
+        returns = ExpectedReturns(mdps, T, full_table=full)
         last = {}
 
         def score(e: int, inferred: TensorDict) -> None:

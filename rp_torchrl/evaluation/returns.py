@@ -16,8 +16,11 @@ from ..game.solvers import episode_return
 class ExpectedReturns:
     """``G[k, table]`` for the types of ``mdps`` (K rows) and any deterministic tables."""
 
-    def __init__(self, mdps: FactoredMDP, horizon: int, rows_per_batch: int = 512):
+    def __init__(self, mdps: FactoredMDP, horizon: int, rows_per_batch: int = 512, full_table=None):
+        """``full_table(candidates) -> (K, P)``, if given, supplies every candidate's G at once
+        (e.g. from the disk cache) instead of solving the pairs as they come."""
         self.mdps, self.horizon, self.rows_per_batch = mdps, horizon, rows_per_batch
+        self.full_table = full_table
         self._by_table: dict[bytes, float] = {}
         self._by_candidate: torch.Tensor | None = None  # (K, P) dense memo, NaN = not yet solved
         self.solved = 0  # number of G evaluations so far (for logging)
@@ -48,7 +51,10 @@ class ExpectedReturns:
         """G for rows (type index (N,), index into ``candidates`` (P, S))."""
         K, P = self.mdps.batch_size, len(candidates)
         if self._by_candidate is None or self._by_candidate.shape[1] != P:
-            self._by_candidate = torch.full((K, P), float("nan"), dtype=torch.float64, device=candidates.device)
+            if self.full_table is not None:
+                self._by_candidate = self.full_table(candidates).to(device=candidates.device, dtype=torch.float64)
+            else:
+                self._by_candidate = torch.full((K, P), float("nan"), dtype=torch.float64, device=candidates.device)
         memo = self._by_candidate
         values = memo[type_idx, choice]
         todo = torch.isnan(values)

@@ -58,6 +58,16 @@ def value_table(policies: torch.Tensor, thetas: torch.Tensor, spec: GameSpec, me
     return table
 
 
+def cached_value_table(policies: torch.Tensor, thetas: torch.Tensor, spec: GameSpec, measure: str = "G",
+                       cache_dir=None) -> torch.Tensor:
+    """:func:`value_table` through the disk cache: the pool-vs-types tables of G are shared by the
+    exact evaluator and the posterior-aware policies of every run of a sweep."""
+    thetas = check_theta(thetas).to(torch.float64).reshape(-1, 2).cpu()
+    policies = policies.long().cpu()
+    return cached(f"{measure}_table", (spec.to_dict(), thetas, policies),
+                  lambda: value_table(policies, thetas, spec, measure), cache_dir)
+
+
 def regret_table(values: torch.Tensor, optimal: torch.Tensor) -> torch.Tensor:
     """``regret[k, p] = optimal[k] - values[k, p]`` (>= 0 up to round-off when ``optimal`` is the best response's)."""
     return optimal[:, None] - values

@@ -32,7 +32,7 @@ from tensordict import TensorDictBase
 from ..game.mdp import gathering_mdp
 from ..game.solvers import episode_return
 from ..game.spec import GameSpec, check_theta, grid_points_per_side, theta_grid
-from ..game.tables import best_responses, cached, regret_table, value_table
+from ..game.tables import best_responses, cached, cached_value_table, regret_table
 from .base import TypeConditionedPolicy
 from .pool import nearest_grid_index
 
@@ -149,7 +149,7 @@ def g_regret_table(grid: torch.Tensor, candidates: torch.Tensor, spec: GameSpec,
     def compute() -> torch.Tensor:
         optimal_tables = cached("best_responses", (spec.to_dict(), grid), lambda: best_responses(grid, spec).policy, cache_dir)
         optimal = episode_return(gathering_mdp(grid, spec), optimal_tables, spec.horizon)
-        return regret_table(value_table(candidates, grid, spec, "G"), optimal)
+        return regret_table(cached_value_table(candidates, grid, spec, "G", cache_dir), optimal)
 
     return cached("g_regret", (spec.to_dict(), grid, candidates), compute, cache_dir)
 
