@@ -16,6 +16,8 @@ defaults:
 seed: 0
 device: cpu          # cpu | cuda
 progress: true       # progress bars (stderr)
+threads: null        # torch CPU threads (null: torch's default). On a busy machine 1 is far faster:
+                     # the small batched ops spin against other jobs.
 # Tables reused by every run of a sweep (best responses, J/G regret tables) live here.
 cache_dir: ${oc.env:RP_TORCHRL_CACHE,${oc.env:HOME}/.cache/rp_torchrl}
 

@@ -116,6 +116,9 @@ def check_config(cfg: DictConfig) -> torch.device:
     device = check_device(cfg.device)
     if not isinstance(cfg.seed, int) or isinstance(cfg.seed, bool):
         raise ValueError(f"seed must be an integer; got {cfg.seed!r}")
+    threads = cfg.get("threads", None)
+    if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or threads < 1):
+        raise ValueError(f"threads must be null or an integer >= 1; got {threads!r}")
     if cfg.logger.backend not in LOGGER_BACKENDS:
         raise ValueError(f"logger.backend must be one of {LOGGER_BACKENDS}; got {cfg.logger.backend!r}")
     if "eps" in cfg.algo:
@@ -131,6 +134,8 @@ def make_context(cfg: DictConfig) -> RunContext:
     from torchrl.record.loggers import get_logger
 
     device = check_config(cfg)
+    if cfg.get("threads", None):
+        torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     # Absolute paths: with several jobs in one process a relative log dir can lose events.
     output_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
