@@ -4,11 +4,14 @@
 # One group per swappable part; `python train.py --help` lists them.
 defaults:
   - env: gathering
-  # inference before algo: an algo config may replace it (oracle, rand, adaptpool_risk) with
-  # `override /inference@_global_.inference: ...`, which Hydra honours only for a group listed earlier
+  # inference and eval before algo: an algo config may replace them (oracle, rand, adaptpool_risk)
+  # with `override /inference@_global_.inference: ...`, which Hydra honours only for a group
+  # listed earlier. The command line still wins.
   - inference: mce_irl
-  - algo: adaptpool_0.25
+  # eval: the paper's protocol where one run of the algo takes under 5 minutes here from an
+  # empty cache (oracle, rand: their algo configs select it), else quick (see the README)
   - eval: quick
+  - algo: adaptpool_0.25
   - logger: tensorboard
   - launcher: basic
   - _self_

@@ -66,6 +66,10 @@ def test_algo_defaults_pick_their_inference_and_the_command_line_wins():
     assert compose_config("algo=rand").inference._target_.endswith("RandomInference")
     assert compose_config("algo=oracle", "inference=bayes").inference._target_.endswith("BayesInference")
     assert compose_config("algo=adaptpool", "algo.eps=0.5").algo.name == "adaptpool_0.5"
+    # the paper's protocol by default only where a run takes minutes from an empty cache
+    assert compose_config("algo=oracle").eval.episodes == 1000 and compose_config("algo=rand").eval.runs == 10
+    assert compose_config().eval.episodes == compose_config("eval=quick").eval.episodes
+    assert compose_config("algo=rand", "eval=quick").eval.episodes == compose_config("eval=quick").eval.episodes
 
 
 @pytest.mark.parametrize("group", ["launcher", "logger", "env"])
