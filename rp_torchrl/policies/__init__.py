@@ -14,5 +14,7 @@ __all__ += ["MinimaxPoolPolicy", "RiskPoolPolicy", "credible_order", "credible_s
             "expected_regret", "g_regret_table", "pick_min_rows"]
 
 from .dqn import AdaptDQNPolicy, make_exploration_policy, make_q_network, make_qvalue_actor
+from .dqn_training import TRAINING_TARGETS, AdaptDQNTrainer
 
-__all__ += ["AdaptDQNPolicy", "make_exploration_policy", "make_q_network", "make_qvalue_actor"]
+__all__ += ["AdaptDQNPolicy", "AdaptDQNTrainer", "TRAINING_TARGETS", "make_exploration_policy", "make_q_network",
+            "make_qvalue_actor"]
