@@ -156,7 +156,7 @@ def test_short_training_run_lowers_the_regression_loss(q_cache):
     assert len(losses) == 20 and losses[-1] < 0.2 * losses[0]
     # the hooks report epsilon falling linearly to its end value, and the learning rate
     eps = [m["train/epsilon"] for m in logged]
-    assert eps[0] < 1.0 and eps[-1] == pytest.approx(0.01) and all(a >= b for a, b in zip(eps, eps[1:]))
+    assert eps == pytest.approx([1.0 - 0.99 * i / 19 for i in range(20)])
     assert logged[-1]["train/lr"] == pytest.approx(3e-4) and logged[-1]["train/env_steps_per_s"] > 0
 
 
@@ -216,6 +216,29 @@ def test_checkpoint_round_trips_network_optimiser_and_step(q_cache, tmp_path):
     ckpt = torch.load(path, weights_only=False)
     assert ckpt["architecture"] == {"in_features": 52, "hidden_sizes": [64, 32, 16], "out_features": 5,
                                     "activation": "LeakyReLU", "negative_slope": 0.1}
+
+
+def test_training_resumed_from_a_checkpoint_continues_the_schedule(q_cache, tmp_path):
+    class Stop(Exception):
+        pass
+
+    def stop_after_two(done, total):
+        if done == 2 * 64 * 25:
+            raise Stop
+
+    interrupted = small_trainer(q_cache, total_frames=64 * 25 * 4, progress=stop_after_two)
+    with pytest.raises(Stop):
+        interrupted.train()
+    assert interrupted.step == 2
+    path = interrupted.save_checkpoint(tmp_path / "half.pt")
+
+    logged = []
+    resumed = small_trainer(q_cache, total_frames=64 * 25 * 4, log=lambda m, step: logged.append((step, m)))
+    resumed.load_checkpoint(path)
+    resumed.train()
+    assert [step for step, _ in logged] == [3, 4]
+    assert [m["train/epsilon"] for _, m in logged] == pytest.approx([1.0 - 0.99 * 2 / 3, 0.01])
+    assert logged[-1][1]["train/lr"] == pytest.approx(3e-4)
 
 
 def test_td_checkpoint_keeps_the_target_network(q_cache, tmp_path):

@@ -167,7 +167,7 @@ class AdaptDQNTrainer:
         }
 
     def epsilon(self, step: int) -> float:
-        """Linear decay from eps_init (step 0) to eps_end (the last batch)."""
+        """Epsilon of batch ``step``: linear from eps_init (the first batch) to eps_end (the last)."""
         frac = min(1.0, step / max(1, self.num_batches - 1))
         return self.eps_init + frac * (self.eps_end - self.eps_init)
 
@@ -203,6 +203,7 @@ class AdaptDQNTrainer:
         exploration = make_exploration_policy(self.actor, annealing_num_steps=max(1, self.num_batches - 1),
                                               eps_init=self.eps_init, eps_end=self.eps_end, device=self.device)
         egreedy = exploration[-1]
+        egreedy.eps.fill_(self.epsilon(self.step))  # a resumed run goes on where the schedule stopped
         remaining = self.num_batches - self.step
         collector = Collector(env, exploration, frames_per_batch=self.frames_per_batch,
                               total_frames=remaining * self.frames_per_batch, device=self.device,
@@ -218,7 +219,8 @@ class AdaptDQNTrainer:
         losses = []
         try:
             for batch in collector:
-                egreedy.eps.fill_(self.epsilon(self.step + 1))  # the schedule of the batch collected next
+                collected_eps = self.epsilon(self.step)
+                egreedy.eps.fill_(self.epsilon(self.step + 1))  # for the batch the collector gathers next
                 batch = batch.reshape(-1)
                 frames_since += batch.numel()
 
@@ -257,7 +259,7 @@ class AdaptDQNTrainer:
                     now = time.perf_counter()
                     self.log({
                         "train/loss": float(torch.stack(losses).mean()),
-                        "train/epsilon": float(egreedy.eps),
+                        "train/epsilon": collected_eps,  # of the batch just trained on
                         "train/lr": self.optimizer.param_groups[0]["lr"],
                         "train/env_steps_per_s": frames_since / max(now - t_last, 1e-9),
                         "train/frames": float(self.step * self.frames_per_batch),
