@@ -76,3 +76,39 @@ def adaptpool_posterior(rule: str = "risk", eps: float = 0.25, level: float = 0.
              len(policy.grid), seconds, float(regret.amax(0).min()), float(regret.mean(0).min()))
     ctx.log({"train/regret_table_seconds": seconds}, 0)
     return policy
+
+
+def adaptdqn(target: str = "qstar", checkpoint: str | None = None, resume: bool = False, *, spec: GameSpec,
+             ctx: RunContext, **trainer_args):
+    """AdaptDQN (Algorithm 3): one Q-network on the state augmented with theta, trained on
+    Theta_0.25 (``target="qstar"``: the paper's regression on Q*; ``"td"``: standard DQN).
+
+    ``checkpoint``: a checkpoint of an earlier run: with ``resume`` training continues from it
+    (network, optimiser, step), otherwise its network is evaluated as it is. The trained
+    network, optimiser and step are saved as ``checkpoint.pt`` in the run folder.
+    """
+    from .policies.dqn import AdaptDQNPolicy
+    from .policies.dqn_training import AdaptDQNTrainer
+
+    if checkpoint is not None and not resume:
+        log.info("AdaptDQN: evaluating the network of %s (no training)", checkpoint)
+        return AdaptDQNPolicy.from_checkpoint(checkpoint, spec, device=ctx.device)
+    bar = ctx.progress_bar(100, f"training AdaptDQN ({target})")
+    done = [0]
+
+    def progress(frames: int, total: int) -> None:  # the bar in percent of the frame budget
+        pct = int(100 * frames / total)
+        bar.update(pct - done[0])
+        done[0] = pct
+
+    trainer = AdaptDQNTrainer(target=target, spec=spec, device=ctx.device, seed=ctx.seed, cache_dir=ctx.cache_dir,
+                              log=ctx.log, progress=progress, **trainer_args)
+    if checkpoint is not None:
+        trainer.load_checkpoint(checkpoint)
+        log.info("AdaptDQN: resuming from %s at step %d", checkpoint, trainer.step)
+    log.info("AdaptDQN (%s): %d env steps in %d batches of %d", target, trainer.total_frames, trainer.num_batches,
+             trainer.frames_per_batch)
+    policy = trainer.train()
+    path = trainer.save_checkpoint(ctx.output_dir / "checkpoint.pt")
+    log.info("AdaptDQN: checkpoint %s", path)
+    return policy

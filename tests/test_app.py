@@ -198,3 +198,21 @@ def test_the_inference_pass_is_shared_through_the_cache(tmp_path):
     # another step size is another inference pass
     run_protocol(pool1, MCEIRLInference(spec, eta=0.02), spec, cfg, seed=2, cache_dir=tmp_path)
     assert len(list(tmp_path.glob("inference_pass-*.pt"))) == 2
+
+
+def test_adaptdqn_trains_saves_a_checkpoint_and_evaluates_it_again(tmp_path):
+    """A tiny AdaptDQN run leaves checkpoint.pt and training curves; evaluating that checkpoint
+    (no training) reproduces the run's test phase exactly."""
+    tiny = ["algo=adaptdqn", "algo.train.total_frames=51200", "algo.train.num_envs=256", "algo.train.updates_per_batch=4",
+            "logger=tensorboard", *TINY]
+    train(tmp_path / "a", *tiny)
+    run = tmp_path / "a" / "run"
+    assert (run / "checkpoint.pt").is_file()
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    scalars = {t for p in run.rglob("events.out.tfevents.*") for t in EventAccumulator(str(p.parent)).Reload().Tags()["scalars"]}
+    assert {"train/loss", "train/epsilon", "train/lr", "train/env_steps_per_s"} <= scalars
+    train(tmp_path / "b", *tiny, f"algo.train.checkpoint={run / 'checkpoint.pt'}")
+    a, b = (np.load(tmp_path / x / "run" / "results.npz") for x in ("a", "b"))
+    assert np.array_equal(a["totals"], b["totals"]) and np.array_equal(a["thetas"], b["thetas"])
+    assert not (tmp_path / "b" / "run" / "checkpoint.pt").exists()  # nothing was trained

@@ -1,0 +1,25 @@
+# AdaptDQN: one Q-network on the state augmented with theta (52 inputs; 64-32-16 LeakyReLU(0.1); 5 outputs),
+# trained on types drawn from Theta_0.25; at test time the greedy action for (s_t, theta_t).
+#   python train.py algo=adaptdqn                          # the paper's training (regression on Q*)
+#   python train.py algo=adaptdqn algo.train.target=td     # standard DQN on the env's rewards
+#   python train.py algo=adaptdqn algo.train.checkpoint=/path/checkpoint.pt   # evaluate a trained network
+name: adaptdqn
+train:
+  _target_: rp_torchrl.algos.adaptdqn
+  target: qstar             # qstar (the paper: regress the 5 outputs on Q*_theta_iter) | td (DQNLoss, replay, target net)
+  checkpoint: null          # a checkpoint.pt of an earlier run: evaluated as is, or resumed with resume=true
+  resume: false
+  total_frames: 16000000    # env steps of the budget (about 4 minutes of training here)
+  num_envs: 1024            # instances of the batched GatheringEnv, each with its own theta_iter
+  steps_per_batch: 25
+  updates_per_batch: 192    # Adam steps after each collected batch
+  minibatch_size: 1024
+  lr: 0.01                  # cosine from lr to lr_final over training
+  lr_final: 1.0e-05
+  eps_init: 1.0             # epsilon-greedy, linear from eps_init to eps_end over training
+  eps_end: 0.01
+  train_grid_step: 0.25     # Theta_train
+  target_scale: null        # null: 1 - gamma (the network predicts (1 - gamma) Q)
+  replay_size: 1000000      # td only
+  target_update_tau: 0.005  # td only
+  num_threads: 1            # torch threads while training on CPU
