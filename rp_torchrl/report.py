@@ -74,7 +74,7 @@ STATISTICS = (
     Statistic("inference_error_avg", "inference_error", "mean", "inference error (average)", 3),
     Statistic("inference_error_worst", "inference_error", "max", "inference error (worst case)", 3),
 )
-MEAN_REGRET = Statistic("mean_regret", "regret", "mean", "mean regret vs Oracle (all episodes)", 2)
+MEAN_REGRET = Statistic("mean_regret", "regret", "mean", "mean regret vs Oracle (all scored episodes)", 2)
 
 
 class NoRunsFound(FileNotFoundError):
@@ -300,7 +300,7 @@ def _per_run_values(results: ProtocolResults, quantity: str) -> np.ndarray:
 @dataclass
 class RunSummary:
     """The table's numbers for one run: per reported episode {statistic key: Estimate}, and the
-    regret against Oracle averaged over all episodes."""
+    regret against Oracle averaged over all (scored) episodes."""
 
     run: SweepRun
     at_episode: dict[int, dict[str, Estimate]]
@@ -321,8 +321,9 @@ class SweepSummary:
 
 
 def reported_episodes(results: ProtocolResults, episodes=DEFAULT_REPORT_EPISODES) -> list[int]:
-    """The requested episodes within the run's protocol, and its last one (the heat maps' episode)."""
-    return sorted({e for e in episodes if 1 <= e <= results.episodes} | {results.episodes})
+    """The requested episodes that the run scored, and its last one (the heat maps' episode)."""
+    scored = results.scored_episodes
+    return sorted({e for e in episodes if e in scored} | set(scored[-1:]))
 
 
 def summarize_run(run: SweepRun, episodes=DEFAULT_REPORT_EPISODES, n_resamples: int = DEFAULT_RESAMPLES,
@@ -331,7 +332,8 @@ def summarize_run(run: SweepRun, episodes=DEFAULT_REPORT_EPISODES, n_resamples: 
     at = reported_episodes(run.results, episodes)
     quantities = {q: _per_run_values(run.results, q) for q in CURVES}
     blocks = [quantities[q][:, :, e - 1] for e in at for q in CURVES]
-    blocks.append(quantities["regret"].mean(-1))  # mean regret vs Oracle over all episodes
+    # mean regret vs Oracle over all (scored) episodes
+    blocks.append(quantities["regret"][:, :, np.array(run.results.scored_episodes) - 1].mean(-1))
     estimates = bootstrap_over_runs(np.stack(blocks), n_resamples, seed, confidence)
     by_episode = {}
     for i, e in enumerate(at):
@@ -352,6 +354,12 @@ def summarize(runs: list[SweepRun], sweep: str | Path, episodes=DEFAULT_REPORT_E
                      + "; ".join(sorted(protocols)) + ". Compare them with care.")
     if any(run.results.totals.shape[1] < 2 for run in runs):
         notes.append("Runs with a single repetition have no confidence interval (nothing to resample).")
+    partial = [f"{run.label} ({len(run.results.scored_episodes)} of {run.results.episodes})" for run in runs
+               if len(run.results.scored_episodes) < run.results.episodes]
+    if partial:
+        notes.append("Runs that scored a subset of their episodes (eval.score_episodes): " + ", ".join(partial)
+                     + ". Their curves pass through those episodes and their mean regret vs Oracle averages "
+                     "them only, so it weighs early episodes more than a run that scored all.")
     all_episodes = sorted({e for s in summaries for e in s.at_episode})
     return SweepSummary(sweep=Path(sweep), episodes=all_episodes, runs=summaries, n_resamples=n_resamples,
                         seed=seed, confidence=confidence, notes=notes)

@@ -121,6 +121,9 @@ def test_seeds_make_runs_reproducible(mode):
     (["device=tpu"], "device must be one of"),
     (["logger.backend=wandb2"], "logger.backend must be one of"),
     (["inference=bayes", "inference.update_every=step"], "eval.mode=exact needs an inference module"),
+    (["eval.score_episodes=some"], "eval.score_episodes must be one of ('all', 'log')"),
+    (["eval.episodes=20", "eval.score_episodes=[1,21]"], "a non-empty list of episodes in 1..20"),
+    (["eval.mode=rollout", "eval.score_episodes=log"], "eval.score_episodes must be 'all' with eval.mode=rollout"),
 ])
 def test_bad_config_is_refused_before_any_work(overrides, message):
     cfg = compose_config(*overrides)
@@ -142,6 +145,44 @@ def test_unknown_algo_and_bad_values_fail_on_the_command_line_without_writing_re
     proc = train(tmp_path, *TINY, "eval.runs=0", check=False)  # the last override wins
     assert proc.returncode != 0 and "eval.runs must be an integer >= 1" in proc.stderr
     assert not list(tmp_path.rglob("results.npz"))
+
+
+def test_log_spaced_episodes_hold_the_report_episodes():
+    from rp_torchrl.evaluation.protocol import log_spaced_episodes
+
+    paper = log_spaced_episodes(1000)
+    assert {1, 2, 9, 10, 100, 1000} <= set(paper) and 40 <= len(paper) <= 60 and paper == sorted(set(paper))
+    assert log_spaced_episodes(7) == list(range(1, 8)) and log_spaced_episodes(150)[-1] == 150
+
+
+def test_scoring_a_subset_of_episodes_changes_nothing_else(tmp_path):
+    """Scoring episodes 1, 4, 6 gives those totals exactly as scoring all does, NaN elsewhere, the same
+    estimates everywhere; the summary, the figures and the report keep to the scored episodes."""
+    from rp_torchrl import report
+    from rp_torchrl.evaluation.figures import save_run_figures
+    from rp_torchrl.policies.dqn import AdaptDQNPolicy, make_q_network
+
+    spec = GameSpec()
+    torch.manual_seed(0)
+    policy = AdaptDQNPolicy(make_q_network(spec), spec)  # an untrained network: a table that changes with every estimate
+    args = dict(type_step=1.0, runs=2, episodes=6)
+    full = run_protocol(policy, MCEIRLInference(spec, eta=0.01), spec, EvalConfig(**args), seed=5)
+    part = run_protocol(policy, MCEIRLInference(spec, eta=0.01), spec, EvalConfig(**args, score_episodes=[1, 4, 6]),
+                        seed=5)
+    assert torch.equal(part.thetas, full.thetas) and part.scored_episodes == [1, 4, 6]
+    assert torch.equal(part.totals[..., [0, 3, 5]], full.totals[..., [0, 3, 5]])
+    assert torch.isnan(part.totals[..., [1, 2, 4]]).all()
+    summary = part.summary(episodes=(1, 2, 6))
+    assert set(summary["at_episode"]) == {"1", "6"} and summary["scored_episodes"] == 3
+    assert all(np.isfinite(v) for stats in summary["at_episode"].values() for v in stats.values())
+    for name, res in (("full", full), ("part", part)):
+        folder = tmp_path / "sweep" / f"0_{name}"
+        res.save(folder)
+        (folder / ".hydra").mkdir()
+        (folder / ".hydra" / "config.yaml").write_text(f"algo:\n  name: dqn_{name}\n")
+        assert len(save_run_figures(res, tmp_path / "figs" / name)) == 6
+    text = report.write_report(tmp_path / "sweep", tmp_path / "out", episodes=(1, 2, 6), n_resamples=99).read_text()
+    assert "scored a subset of their episodes" in text and "(3 of 6)" in text
 
 
 # ------------------------------------------------------------------ sweeps

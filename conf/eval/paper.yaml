@@ -4,3 +4,4 @@ type_step: 0.1
 runs: 10
 episodes: 1000
 mode: exact      # exact | rollout
+score_episodes: all  # all | log (~50 log-spaced episodes incl. 1, 10, 100, 1000) | [1, 10, ...]; exact mode

@@ -4,3 +4,4 @@ type_step: 0.5
 runs: 4
 episodes: 100
 mode: exact
+score_episodes: all  # all | log | a list of episodes: where the exact mode computes G (inference runs throughout)

@@ -28,7 +28,9 @@ def curve_figure(runs: dict[str, ProtocolResults], what: str = "total_reward"):
         curves = res.curves()
         x = np.arange(1, res.episodes + 1)
         for ax, stat in zip(axes, ("worst", "avg")):
-            ax.plot(x, curves[f"{what}_{stat}"], label=name)
+            y = curves[f"{what}_{stat}"]
+            keep = np.isfinite(y)  # a run that scored a subset of episodes: a line through those
+            ax.plot(x[keep], y[keep], label=name)
     for ax, stat in zip(axes, ("worst case over types", "average over types")):
         _episode_axis(ax, max(r.episodes for r in runs.values()))
         ax.set_title(f"{what.replace('_', ' ')}: {stat}")
@@ -51,6 +53,8 @@ def heatmap_figure(runs: dict[str, ProtocolResults], what: str = "total_reward",
     values = {}
     for name, res in runs.items():
         e = (episode or res.episodes) - 1
+        if e + 1 not in res.scored_episodes:
+            raise ValueError(f"episode must be one that the run {name!r} scored; got {e + 1}")
         data = {"total_reward": res.totals, "regret": res.regret, "inference_error": res.inference_error}[what]
         values[name] = data[:, :, e].mean(1).numpy()
     vmin, vmax = min(v.min() for v in values.values()), max(v.max() for v in values.values())

@@ -45,6 +45,11 @@ class EvalConfig:
     runs: int = 10
     episodes: int = 1000
     mode: str = "exact"
+    # Episodes whose totals the exact mode computes: "all"; "log" (1..10, then 20 per decade,
+    # and the report's episodes 1, 10, 100, 1000 and the last); or a list of episode numbers.
+    # The inference runs through every episode either way; only G is skipped (NaN) elsewhere.
+    # For a policy whose table changes with every estimate (AdaptDQN), G dominates the cost.
+    score_episodes: str | list = "all"
 
     def __post_init__(self):
         grid_points_per_side(self.type_step, "eval.type_step")
@@ -54,6 +59,43 @@ class EvalConfig:
                 raise ValueError(f"eval.{name} must be an integer >= 1; got {value!r}")
         if self.mode not in MODES:
             raise ValueError(f"eval.mode must be one of {MODES}; got {self.mode!r}")
+        self.scored = scored_episodes(self.score_episodes, self.episodes)
+        if self.mode == "rollout" and len(self.scored) < self.episodes:
+            raise ValueError("eval.score_episodes must be 'all' with eval.mode=rollout (a rollout samples every "
+                             f"episode's reward anyway); got {self.score_episodes!r}")
+
+
+SCORE_EPISODES = ("all", "log")
+
+
+def log_spaced_episodes(episodes: int, per_decade: int = 20) -> list[int]:
+    """1..10, then ``per_decade`` points per decade, plus 100, 1000 and ``episodes``: the curves'
+    shape on a log axis at a few percent of the cost of every episode (~50 of 1000)."""
+    points = set(range(1, min(10, episodes) + 1)) | {episodes}
+    points |= {e for e in (100, 1000) if e <= episodes}
+    k = 0
+    while (e := round(10 ** (k / per_decade))) <= episodes:
+        points.add(e)
+        k += 1
+    return sorted(points)
+
+
+def scored_episodes(spec, episodes: int) -> list[int]:
+    """The 1-based episodes that ``eval.score_episodes`` asks for, checked."""
+    if isinstance(spec, str):
+        if spec not in SCORE_EPISODES:
+            raise ValueError(f"eval.score_episodes must be one of {SCORE_EPISODES} or a list of episodes "
+                             f"in 1..{episodes}; got {spec!r}")
+        return list(range(1, episodes + 1)) if spec == "all" else log_spaced_episodes(episodes)
+    try:
+        chosen = sorted({int(e) for e in spec if not isinstance(e, bool) and int(e) == e})
+        ok = len(chosen) == len(set(spec)) and len(chosen) > 0
+    except (TypeError, ValueError):
+        ok = False
+    if not ok or chosen[0] < 1 or chosen[-1] > episodes:
+        raise ValueError(f"eval.score_episodes must be one of {SCORE_EPISODES} or a non-empty list of episodes "
+                         f"in 1..{episodes}; got {spec!r}")
+    return chosen
 
 
 def check_compatible(mode: str, inference: TypeInference) -> None:
@@ -125,7 +167,7 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
     optimal = best_responses(types, spec)
     mdps = gathering_mdp(types, spec)
     optimal_G = episode_return(mdps, optimal.policy, T)
-    totals = torch.empty(N, E, dtype=torch.float64, device=device)
+    totals = torch.full((N, E), float("nan"), dtype=torch.float64, device=device)  # NaN: not scored
     thetas = torch.empty(N, E, 2, dtype=torch.float64, device=device)
     curves = _CurveLogger(optimal_G, types, K, R, log)
     bar = (lambda total, desc: progress_bar(total, desc)) if progress_bar is not None else (lambda total, desc: None)
@@ -136,10 +178,15 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
         full = None if cache_dir is None else (lambda cands: cached_value_table(cands, types, spec, "G", cache_dir))
         returns = ExpectedReturns(mdps, T, full_table=full)
         last = {}
+        scored = torch.zeros(E, dtype=torch.bool)
+        scored[torch.tensor(cfg.scored) - 1] = True
 
         def score(e: int, inferred: TensorDict) -> None:
             """totals[:, e]: G at the true type of the table played in episode e."""
             theta_e = inferred["theta_t"].to(torch.float64)
+            thetas[:, e] = theta_e
+            if not scored[e]:
+                return
             G = torch.empty(N, dtype=torch.float64, device=device)
             # rows whose estimate (and so policy) did not change keep their G
             changed = torch.ones(N, dtype=torch.bool, device=device)
@@ -153,7 +200,7 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
                     G[rows] = returns.of_candidates(type_idx[rows], policy.choose(sub), policy.candidate_tables)
                 else:
                     G[rows] = returns.of_tables(type_idx[rows], policy.episode_tables(sub))
-            totals[:, e], thetas[:, e] = G, theta_e
+            totals[:, e] = G
             last.update(theta=theta_e, G=G)
             curves(totals, thetas, e)
 

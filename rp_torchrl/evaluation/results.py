@@ -15,7 +15,8 @@ DEFAULT_REPORT_EPISODES = (1, 10, 100, 1000)
 @dataclass
 class ProtocolResults:
     """``totals[k, r, e]``: total reward of episode e of run r at type k (exact: its expectation
-    given theta_e); ``thetas[k, r, e]``: theta_e, the estimate played in that episode;
+    given theta_e; NaN at the episodes an exact run did not score, ``eval.score_episodes``);
+    ``thetas[k, r, e]``: theta_e, the estimate played in that episode (every episode);
     ``optimal[k]``: G of the best response for type k (the Oracle), for regret."""
 
     types: torch.Tensor  # (K, 2)
@@ -31,6 +32,11 @@ class ProtocolResults:
         return self.totals.shape[-1]
 
     @property
+    def scored_episodes(self) -> list[int]:
+        """The 1-based episodes with totals (all of them unless the run scored a subset)."""
+        return (torch.isfinite(self.totals).all(1).all(0).nonzero()[:, 0] + 1).tolist()
+
+    @property
     def regret(self) -> torch.Tensor:
         """``G_{theta_test}(pi*_{theta_test}) - total``, (K, R, E)."""
         return self.optimal[:, None, None] - self.totals
@@ -41,7 +47,8 @@ class ProtocolResults:
         return (self.thetas - self.types[:, None, None, :]).norm(dim=-1)
 
     def curves(self) -> dict[str, np.ndarray]:
-        """Per-episode figures (E,): over runs the mean, then over types the average and the worst case."""
+        """Per-episode figures (E,): over runs the mean, then over types the average and the worst case
+        (NaN at unscored episodes for the total reward and the regret)."""
         total, regret, err = (x.mean(1) for x in (self.totals, self.regret, self.inference_error))
         return {
             "total_reward_avg": total.mean(0).numpy(),
@@ -55,12 +62,14 @@ class ProtocolResults:
     def summary(self, episodes=DEFAULT_REPORT_EPISODES) -> dict:
         """The curves at the given episodes (those within the protocol), plus sizes and timing."""
         curves = self.curves()
-        at = [e for e in episodes if e <= self.episodes] or [self.episodes]
+        scored = self.scored_episodes
+        at = [e for e in episodes if e in scored] or scored[-1:]
         return {
             "mode": self.mode,
             "types": int(self.totals.shape[0]),
             "runs": int(self.totals.shape[1]),
             "episodes": self.episodes,
+            "scored_episodes": len(scored),
             "wall_time_s": round(self.wall_time, 2),
             "optimal_avg": float(self.optimal.mean()),
             "optimal_worst": float(self.optimal.min()),
