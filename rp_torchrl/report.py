@@ -248,8 +248,11 @@ class Estimate:
             return number(self.point)
         return f"{number(self.point)} [{number(self.low)}, {number(self.high)}]"
 
-    def as_dict(self) -> dict[str, float]:
-        return {"point": self.point, "low": self.low, "high": self.high}
+    def as_dict(self) -> dict[str, float | None]:
+        """JSON-ready: an interval that does not exist (one run: nothing to resample) is null, not NaN,
+        which strict JSON readers refuse."""
+        return {"point": _number_or_none(self.point), "low": _number_or_none(self.low),
+                "high": _number_or_none(self.high)}
 
 
 def bootstrap_over_runs(blocks: np.ndarray, n_resamples: int = DEFAULT_RESAMPLES, seed: int = 0,
@@ -457,6 +460,10 @@ def report_markdown(summary: SweepSummary, figures: dict[str, Path] | None = Non
     return "\n\n".join(parts) + "\n"
 
 
+def _number_or_none(value) -> float | None:
+    return None if value is None or not np.isfinite(value) else float(value)
+
+
 def report_json(summary: SweepSummary) -> dict:
     """The report's numbers as plain data."""
     return {
@@ -465,7 +472,7 @@ def report_json(summary: SweepSummary) -> dict:
         "runs": [{
             "label": s.run.label, "folder": str(s.run.folder), "algo": s.run.algo, "inference": s.run.inference,
             "mode": s.run.results.mode, "shape": list(s.run.results.totals.shape),
-            "test_phase_s": s.run.results.wall_time, "job_s": s.run.job_seconds,
+            "test_phase_s": _number_or_none(s.run.results.wall_time), "job_s": _number_or_none(s.run.job_seconds),
             "mean_regret": s.mean_regret.as_dict(),
             "at_episode": {str(e): {k: v.as_dict() for k, v in stats.items()} for e, stats in s.at_episode.items()},
         } for s in summary.runs],
@@ -487,7 +494,7 @@ def write_report(sweep: str | Path, out: str | Path | None = None, episodes=DEFA
     results = results_by_label(runs)
     figures = save_figures({**curve_figures(results), **heatmap_figures(results)}, out)
     summary = summarize(runs, sweep, episodes, n_resamples, seed, confidence)
-    (out / "report.json").write_text(json.dumps(report_json(summary), indent=2))
+    (out / "report.json").write_text(json.dumps(report_json(summary), indent=2, allow_nan=False))
     path = out / "report.md"
     path.write_text(report_markdown(summary, figures))
     return path

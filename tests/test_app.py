@@ -15,7 +15,7 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import InstantiationException
 from hydra.utils import get_method, instantiate
 
-from rp_torchrl.evaluation import EvalConfig, run_protocol
+from rp_torchrl.evaluation import EvalConfig, ProtocolResults, run_protocol
 from rp_torchrl.game import GameSpec
 from rp_torchrl.inference import MCEIRLInference
 from rp_torchrl.policies import PoolPolicy
@@ -175,7 +175,9 @@ def test_scoring_a_subset_of_episodes_changes_nothing_else(tmp_path):
     summary = part.summary(episodes=(1, 2, 6))
     assert set(summary["at_episode"]) == {"1", "6"} and summary["scored_episodes"] == 3
     assert all(np.isfinite(v) for stats in summary["at_episode"].values() for v in stats.values())
-    for name, res in (("full", full), ("part", part)):
+    single = ProtocolResults(types=part.types, totals=part.totals[:, :1], thetas=part.thetas[:, :1],
+                             optimal=part.optimal)  # one run: no interval, null (not NaN) in report.json
+    for name, res in (("full", full), ("part", part), ("single", single)):
         folder = tmp_path / "sweep" / f"0_{name}"
         res.save(folder)
         (folder / ".hydra").mkdir()
@@ -183,6 +185,9 @@ def test_scoring_a_subset_of_episodes_changes_nothing_else(tmp_path):
         assert len(save_run_figures(res, tmp_path / "figs" / name)) == 6
     text = report.write_report(tmp_path / "sweep", tmp_path / "out", episodes=(1, 2, 6), n_resamples=99).read_text()
     assert "scored a subset of their episodes" in text and "(3 of 6)" in text
+    data = json.loads((tmp_path / "out" / "report.json").read_text(), parse_constant=lambda c: pytest.fail(c))
+    single_row = next(r for r in data["runs"] if r["label"] == "dqn_single")
+    assert single_row["at_episode"]["1"]["regret_worst"]["low"] is None
 
 
 # ------------------------------------------------------------------ sweeps
