@@ -1,6 +1,7 @@
 """The table and the figure of docs/posterior.md from the paper-protocol run folders.
 
-Each row is one `python train.py ... eval=paper` run folder (summary.json, results.npz):
+Each row is one `python train.py ... eval=paper` run folder (summary.json, results.npz); the AdaptDQN
+rows are scored at the log-spaced episodes (`eval.score_episodes=log`, episodes 1, 10, 100, 1000 among them):
 
     python benchmarks/posterior_table.py outputs/posterior   # prints the table, writes the figure
 """
@@ -22,6 +23,8 @@ ROWS = [  # (run folder name, row label)
     ("adaptpool_0.25_mce_irl", "AdaptPool_0.25 + MCE-IRL"),
     ("adaptpool_0.25_bayes", "AdaptPool_0.25 + Bayes posterior mean"),
     ("adaptpool_0.25_oracle", "AdaptPool_0.25 + true theta (reference)"),
+    ("adaptdqn_mce_irl", "AdaptDQN + MCE-IRL"),
+    ("adaptdqn_bayes", "AdaptDQN + Bayes posterior mean"),
     ("fixedmm", "FixedMM"),
     ("fixedbest", "FixedBest"),
     ("rand", "Rand"),
@@ -45,8 +48,11 @@ def main() -> None:
         s = json.loads(path.read_text())
         assert (s["types"], s["runs"], s["episodes"], s["mode"]) == (441, 10, 1000, "exact"), (folder, s)
         at = s["at_episode"]
+        time = f"{s['wall_time_s'] / 60:.0f} min"
+        if s.get("scored_episodes", s["episodes"]) < s["episodes"]:
+            time += f" ({s['scored_episodes']} episodes scored)"
         print(f"| {label} | " + " | ".join(f"{at[e]['regret_worst']:.2f}" for e in EPISODES) + " | "
-              + " | ".join(f"{at[e]['regret_avg']:.2f}" for e in EPISODES) + f" | {s['wall_time_s'] / 60:.0f} min |")
+              + " | ".join(f"{at[e]['regret_avg']:.2f}" for e in EPISODES) + f" | {time} |")
     runs = {"AdaptPool_0.25 + MCE-IRL": ProtocolResults.load(args.runs / "adaptpool_0.25_mce_irl"),
             "adaptpool_risk (Bayes posterior)": ProtocolResults.load(args.runs / "adaptpool_risk")}
     for name, res in runs.items():
