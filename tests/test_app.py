@@ -64,6 +64,7 @@ def test_every_algo_composes_with_every_inference_and_eval(algo):
 def test_algo_defaults_pick_their_inference_and_the_command_line_wins():
     assert compose_config("algo=oracle").inference._target_.endswith("OracleInference")
     assert compose_config("algo=rand").inference._target_.endswith("RandomInference")
+    assert compose_config("algo=fixedmm").inference._target_.endswith("FixedInference")
     assert compose_config("algo=oracle", "inference=bayes").inference._target_.endswith("BayesInference")
     assert compose_config("algo=adaptpool", "algo.eps=0.5").algo.name == "adaptpool_0.5"
     # the paper's protocol by default only where a run takes minutes from an empty cache
@@ -145,6 +146,24 @@ def test_unknown_algo_and_bad_values_fail_on_the_command_line_without_writing_re
     proc = train(tmp_path, *TINY, "eval.runs=0", check=False)  # the last override wins
     assert proc.returncode != 0 and "eval.runs must be an integer >= 1" in proc.stderr
     assert not list(tmp_path.rglob("results.npz"))
+
+
+@pytest.mark.parametrize("module", ["oracle", "fixed", "random"])
+def test_modules_that_ignore_x_skip_its_sampling_and_change_nothing(module):
+    """The exact mode samples no x episodes for a module whose estimate ignores them; the results are
+    those of the full pass (the module's ``observes`` forced on)."""
+    from rp_torchrl.inference import FixedInference, OracleInference, RandomInference
+
+    spec, policy = GameSpec(), PoolPolicy.from_grid(1.0, GameSpec())
+    make = {"oracle": OracleInference, "fixed": lambda spec: FixedInference(spec, theta=(0.5, -0.5)),
+            "random": lambda spec: RandomInference(spec, seed=4)}[module]
+    cfg = EvalConfig(type_step=1.0, runs=2, episodes=3)
+    quick = make(spec)
+    assert quick.observes is False
+    full = make(spec)
+    full.observes = True
+    a, b = (run_protocol(policy, m, spec, cfg, seed=1) for m in (quick, full))
+    assert torch.equal(a.thetas, b.thetas) and torch.equal(a.totals, b.totals)
 
 
 def test_log_spaced_episodes_hold_the_report_episodes():

@@ -123,6 +123,11 @@ def _inference_pass(inference: TypeInference, spec: GameSpec, types: torch.Tenso
     partner = PartnerSampler(soft_bellman_policy(types, spec).policy, spec)
     everyone = torch.ones(N, dtype=torch.bool, device=device)
     state = inference.new_partner(inference.init_state(N, device), everyone, types[type_idx])
+    if not inference.observes:  # its estimate ignores x: nothing to sample or update
+        inferred = _inferred(inference, state)
+        for e in range(episodes):
+            on_episode(e, inferred)
+        return
     # x's episodes are i.i.d. given its type (it always restarts and ignores y): draw several
     # at once, compactly stored, and feed them one by one.
     per_draw = max(1, min(episodes, sample_rows // N))

@@ -43,6 +43,9 @@ class TypeInference(nn.Module):
 
     update_every: str = "episode"
     posterior_size: int | None = None  # length of the posterior vector, for modules that have one
+    # False for modules whose estimate never depends on what x does (oracle, fixed, random): an
+    # evaluator need not sample x's episodes for them.
+    observes: bool = True
 
     def __init__(self, spec: GameSpec | None = None):
         super().__init__()
@@ -115,6 +118,8 @@ class TypeInference(nn.Module):
 class OracleInference(TypeInference):
     """Emits the true type (the reference: what perfect inference would give)."""
 
+    observes = False
+
     def init_state(self, batch_size, device=None):
         return TensorDict(theta=torch.zeros(batch_size, 2, dtype=torch.float64, device=device), batch_size=[batch_size])
 
@@ -130,6 +135,8 @@ class OracleInference(TypeInference):
 
 class FixedInference(TypeInference):
     """Emits a constant theta (e.g. (0, 0), the prior of MCE-IRL, or a chosen type)."""
+
+    observes = False
 
     def __init__(self, spec: GameSpec | None = None, theta=(0.0, 0.0)):
         super().__init__(spec)
@@ -151,6 +158,8 @@ class RandomInference(TypeInference):
     With a best-response policy this is the Rand baseline of SPEC.md: a type drawn uniformly
     per run, acted on throughout.
     """
+
+    observes = False
 
     def __init__(self, spec: GameSpec | None = None, sampler=None, seed: int = 0):
         super().__init__(spec)
