@@ -6,7 +6,8 @@ episodes go; in episode e agent y plays ``s -> psi(s, theta_e)``.
 
 * ``exact``: x's episodes are sampled (x ignores y), the inference module consumes them
   standalone, and the total reward of episode e is its expectation given theta_e,
-  ``G_{theta_test}(psi(., theta_e))``, computed exactly (SPEC.md allows this).
+  ``G_{theta_test}(psi(., theta_e))``, computed exactly (SPEC.md allows this), at every episode
+  or, with ``score_episodes``, at chosen ones (the estimates still run through every episode).
 * ``rollout``: every step is sampled through the TorchRL pipeline: GatheringEnv, the
   ThetaTransform fed by the inference module, the policy module.
 """
@@ -119,8 +120,6 @@ def _inference_pass(inference: TypeInference, spec: GameSpec, types: torch.Tenso
     ``on_episode(e, inferred)`` with what the module emits at the episode's start, then x's
     sampled episode (x ignores y) and the module's update."""
     device, N, T = types.device, len(type_idx), spec.horizon
-    generator = torch.Generator(device=device).manual_seed(seed)
-    partner = PartnerSampler(soft_bellman_policy(types, spec).policy, spec)
     everyone = torch.ones(N, dtype=torch.bool, device=device)
     state = inference.new_partner(inference.init_state(N, device), everyone, types[type_idx])
     if not inference.observes:  # its estimate ignores x: nothing to sample or update
@@ -128,6 +127,8 @@ def _inference_pass(inference: TypeInference, spec: GameSpec, types: torch.Tenso
         for e in range(episodes):
             on_episode(e, inferred)
         return
+    generator = torch.Generator(device=device).manual_seed(seed)
+    partner = PartnerSampler(soft_bellman_policy(types, spec).policy, spec)
     # x's episodes are i.i.d. given its type (it always restarts and ignores y): draw several
     # at once, compactly stored, and feed them one by one.
     per_draw = max(1, min(episodes, sample_rows // N))
