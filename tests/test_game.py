@@ -285,3 +285,17 @@ def test_model_runs_on_the_device_of_its_inputs():
         br = best_response(mdp)
         assert br.policy.device.type == device and mdp.partner_kernel.device.type == device
         assert math.isfinite(float(episode_return(mdp, br.policy, 10).sum()))
+
+
+def test_factored_episode_totals_match_the_generic_propagation_across_chunks():
+    """FactoredMDP's route to G (y's blocks formed once, chunks of MDPs) against the generic
+    step-by-step propagation, with chunks that do not divide the batch."""
+    from rp_torchrl.game.mdp import TabularMDP
+
+    generator = torch.Generator().manual_seed(3)
+    mdp = gathering_mdp(torch.rand(7, 2, dtype=torch.float64, generator=generator) * 2 - 1, SPEC)
+    stochastic = torch.softmax(torch.randn(7, 625, 5, dtype=torch.float64, generator=generator), -1)
+    table = torch.randint(0, 5, (7, 625), generator=generator)
+    for pi in (stochastic, torch.nn.functional.one_hot(table, 5).to(torch.float64)):
+        generic = TabularMDP.episode_totals(mdp, pi, 60)
+        torch.testing.assert_close(mdp.episode_totals(pi, 60, chunk=3), generic, rtol=0, atol=1e-10)

@@ -62,16 +62,7 @@ def episode_return(mdp: TabularMDP, policy: torch.Tensor, horizon: int) -> torch
 
     Exact forward propagation of the state distribution ``d_{t+1} = d_t P_pi`` from ``D_0``.
     """
-    pi = policy_probs(policy, mdp.num_actions)
-    if hasattr(mdp, "episode_totals"):  # a faster route with the same arithmetic
-        return mdp.episode_totals(pi, horizon)
-    d = mdp.start.to(pi.dtype)
-    total = torch.zeros(d.shape[0], dtype=pi.dtype, device=d.device)
-    for t in range(horizon):
-        total = total + (d * mdp.reward).sum(-1)
-        if t + 1 < horizon:
-            d = mdp.propagate(d, pi)
-    return total
+    return mdp.episode_totals(policy_probs(policy, mdp.num_actions), horizon)
 
 
 def best_response(mdp: TabularMDP, max_iter: int = 100, tie_tol: float = TIE_TOL,
