@@ -65,7 +65,8 @@ class AdaptDQNTrainer:
     batches). After each batch, ``updates_per_batch`` Adam steps on minibatches of
     ``minibatch_size`` (qstar: drawn from the batch just collected; td: from the replay buffer).
     The learning rate follows a cosine from ``lr`` to ``lr_final`` over training; epsilon falls
-    linearly from ``eps_init`` to ``eps_end`` over training (one EGreedyModule step per batch).
+    linearly from ``eps_init`` to ``eps_end`` over training (the EGreedyModule's epsilon is set from
+    that schedule before each batch, so a resumed run continues it).
 
     The defaults were chosen by measurement (docs/policies.md): 16M env steps in 625 batches of
     1024 envs x 25 steps, 192 Adam steps of 1024 per batch, lr 1e-2 -> 1e-5; about 4 minutes on
@@ -219,7 +220,7 @@ class AdaptDQNTrainer:
         losses = []
         try:
             for batch in collector:
-                collected_eps = self.epsilon(self.step)
+                collected_eps = float(egreedy.eps)  # what the exploration module used for this batch
                 egreedy.eps.fill_(self.epsilon(self.step + 1))  # for the batch the collector gathers next
                 batch = batch.reshape(-1)
                 frames_since += batch.numel()
