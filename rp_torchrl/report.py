@@ -49,7 +49,7 @@ HYDRA_RUNTIME = Path(".hydra") / "hydra.yaml"
 DEFAULT_CONFIDENCE = 0.95
 DEFAULT_RESAMPLES = 9999  # scipy.stats.bootstrap's own default
 CURVES = ("total_reward", "regret", "inference_error")  # Figure 3 (a), (b) and (c); one PNG each
-HEATMAPS = tuple(f"heatmap_{what}" for what in CURVES)  # at the last episode
+HEATMAPS = tuple(f"heatmap_{what}" for what in CURVES)  # at the last scored episode
 
 # Reductions over test types, in the order bootstrap_over_runs returns them.
 REDUCTIONS = ("min", "mean", "max")
@@ -324,9 +324,8 @@ class SweepSummary:
 
 
 def reported_episodes(results: ProtocolResults, episodes=DEFAULT_REPORT_EPISODES) -> list[int]:
-    """The requested episodes that the run scored, and its last one (the heat maps' episode)."""
-    scored = results.scored_episodes
-    return sorted({e for e in episodes if e in scored} | set(scored[-1:]))
+    """The requested episodes that the run scored, and its last scored one (the heat maps' episode)."""
+    return results.reported_episodes(episodes)
 
 
 def summarize_run(run: SweepRun, episodes=DEFAULT_REPORT_EPISODES, n_resamples: int = DEFAULT_RESAMPLES,
@@ -383,7 +382,7 @@ def curve_figures(results: dict[str, ProtocolResults]) -> dict[str, plt.Figure]:
 
 
 def heatmap_figures(results: dict[str, ProtocolResults]) -> dict[str, plt.Figure]:
-    """Heat maps over theta_test at each run's last episode, algorithms side by side; names HEATMAPS."""
+    """Heat maps over theta_test at each run's last scored episode, algorithms side by side; names HEATMAPS."""
     return {f"heatmap_{what}": heatmap_figure(results, what) for what in CURVES}
 
 
@@ -513,7 +512,7 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("sweep", type=Path, help="a sweep folder (outputs/multirun/<time>) or a single run folder")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default: <sweep>/report)")
     parser.add_argument("--episodes", type=_positive_int, nargs="+", default=list(DEFAULT_REPORT_EPISODES),
-                        help="episodes of the table (those within each run's protocol; its last one is added)")
+                        help="episodes of the table (those each run scored; its last scored one is added)")
     parser.add_argument("--resamples", type=_positive_int, default=DEFAULT_RESAMPLES, help="bootstrap resamples")
     parser.add_argument("--seed", type=int, default=0, help="seed of the bootstrap")
     args = parser.parse_args(argv)

@@ -175,8 +175,9 @@ def test_log_spaced_episodes_hold_the_report_episodes():
 
 
 def test_scoring_a_subset_of_episodes_changes_nothing_else(tmp_path):
-    """Scoring episodes 1, 4, 6 gives those totals exactly as scoring all does, NaN elsewhere, the same
-    estimates everywhere; the summary, the figures and the report keep to the scored episodes."""
+    """Scoring episodes 1, 2, 4 of 6 gives those totals exactly as scoring all does, NaN elsewhere, the
+    same estimates everywhere; the summary, the figures (heat maps at the last scored episode, 4) and
+    the report keep to the scored episodes."""
     from rp_torchrl import report
     from rp_torchrl.evaluation.figures import save_run_figures
     from rp_torchrl.policies.dqn import AdaptDQNPolicy, make_q_network
@@ -186,13 +187,14 @@ def test_scoring_a_subset_of_episodes_changes_nothing_else(tmp_path):
     policy = AdaptDQNPolicy(make_q_network(spec), spec)  # an untrained network: a table that changes with every estimate
     args = dict(type_step=1.0, runs=2, episodes=6)
     full = run_protocol(policy, MCEIRLInference(spec, eta=0.01), spec, EvalConfig(**args), seed=5)
-    part = run_protocol(policy, MCEIRLInference(spec, eta=0.01), spec, EvalConfig(**args, score_episodes=[1, 4, 6]),
+    part = run_protocol(policy, MCEIRLInference(spec, eta=0.01), spec, EvalConfig(**args, score_episodes=[1, 2, 4]),
                         seed=5)
-    assert torch.equal(part.thetas, full.thetas) and part.scored_episodes == [1, 4, 6]
-    assert torch.equal(part.totals[..., [0, 3, 5]], full.totals[..., [0, 3, 5]])
-    assert torch.isnan(part.totals[..., [1, 2, 4]]).all()
-    summary = part.summary(episodes=(1, 2, 6))
-    assert set(summary["at_episode"]) == {"1", "6"} and summary["scored_episodes"] == 3
+    assert torch.equal(part.thetas, full.thetas) and part.scored_episodes == [1, 2, 4]
+    assert torch.equal(part.totals[..., [0, 1, 3]], full.totals[..., [0, 1, 3]])
+    assert torch.isnan(part.totals[..., [2, 4, 5]]).all()
+    summary = part.summary(episodes=(1, 3, 6))
+    assert set(summary["at_episode"]) == {"1", "4"} and summary["scored_episodes"] == 3
+    assert report.reported_episodes(part, (1, 3, 6)) == [1, 4]
     assert all(np.isfinite(v) for stats in summary["at_episode"].values() for v in stats.values())
     single = ProtocolResults(types=part.types, totals=part.totals[:, :1], thetas=part.thetas[:, :1],
                              optimal=part.optimal)  # one run: no interval, null (not NaN) in report.json
@@ -202,7 +204,7 @@ def test_scoring_a_subset_of_episodes_changes_nothing_else(tmp_path):
         (folder / ".hydra").mkdir()
         (folder / ".hydra" / "config.yaml").write_text(f"algo:\n  name: dqn_{name}\n")
         assert len(save_run_figures(res, tmp_path / "figs" / name)) == 6
-    text = report.write_report(tmp_path / "sweep", tmp_path / "out", episodes=(1, 2, 6), n_resamples=99).read_text()
+    text = report.write_report(tmp_path / "sweep", tmp_path / "out", episodes=(1, 3, 6), n_resamples=99).read_text()
     assert "scored a subset of their episodes" in text and "(3 of 6)" in text
     data = json.loads((tmp_path / "out" / "report.json").read_text(), parse_constant=lambda c: pytest.fail(c))
     single_row = next(r for r in data["runs"] if r["label"] == "dqn_single")

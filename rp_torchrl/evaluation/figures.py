@@ -42,7 +42,7 @@ def curve_figure(runs: dict[str, ProtocolResults], what: str = "total_reward"):
 
 def heatmap_figure(runs: dict[str, ProtocolResults], what: str = "total_reward", episode: int | None = None,
                    max_columns: int = 4):
-    """Heat maps over theta_test (theta_1 up, theta_2 across) at one episode (default: each run's last),
+    """Heat maps over theta_test (theta_1 up, theta_2 across) at one episode (default: each run's last scored one),
     of the run-mean total reward, regret or inference error; one panel per algorithm on a shared colour
     scale, wrapped into rows of at most ``max_columns`` panels (a whole sweep stays legible)."""
     names = list(runs)
@@ -52,7 +52,7 @@ def heatmap_figure(runs: dict[str, ProtocolResults], what: str = "total_reward",
                              squeeze=False)
     values = {}
     for name, res in runs.items():
-        e = (episode or res.episodes) - 1
+        e = (episode or res.scored_episodes[-1]) - 1
         if e + 1 not in res.scored_episodes:
             raise ValueError(f"episode must be one that the run {name!r} scored; got {e + 1}")
         data = {"total_reward": res.totals, "regret": res.regret, "inference_error": res.inference_error}[what]

@@ -107,15 +107,21 @@ def check_compatible(mode: str, inference: TypeInference) -> None:
                          f"{type(inference).__name__} updates every {inference.update_every} (use eval.mode=rollout)")
 
 
-def _inferred(inference: TypeInference, state: TensorDict) -> TensorDict:
+def _inferred(inference: TypeInference, state: TensorDict, with_posterior: bool) -> TensorDict:
     out = TensorDict(theta_t=inference.estimate(state), batch_size=state.batch_size)
-    if inference.posterior_size is not None:
+    if with_posterior and inference.posterior_size is not None:
         out.set("theta_posterior", inference.posterior(state))
     return out
 
 
+def _episodes_per_draw(episodes: int, rows: int, sample_rows: int) -> int:
+    """How many of x's episodes per row one draw samples (``sample_rows`` episodes at most)."""
+    return max(1, min(episodes, sample_rows // rows))
+
+
 def _inference_pass(inference: TypeInference, spec: GameSpec, types: torch.Tensor, type_idx: torch.Tensor, episodes: int,
-                    seed: int, sample_rows: int, on_episode: Callable[[int, TensorDict], None]) -> None:
+                    seed: int, sample_rows: int, on_episode: Callable[[int, TensorDict], None],
+                    with_posterior: bool = False) -> None:
     """The test phase seen from the inference module: a fresh partner per row, then per episode
     ``on_episode(e, inferred)`` with what the module emits at the episode's start, then x's
     sampled episode (x ignores y) and the module's update."""
@@ -123,7 +129,7 @@ def _inference_pass(inference: TypeInference, spec: GameSpec, types: torch.Tenso
     everyone = torch.ones(N, dtype=torch.bool, device=device)
     state = inference.new_partner(inference.init_state(N, device), everyone, types[type_idx])
     if not inference.observes:  # its estimate ignores x: nothing to sample or update
-        inferred = _inferred(inference, state)
+        inferred = _inferred(inference, state, with_posterior)
         for e in range(episodes):
             on_episode(e, inferred)
         return
@@ -131,9 +137,9 @@ def _inference_pass(inference: TypeInference, spec: GameSpec, types: torch.Tenso
     partner = PartnerSampler(soft_bellman_policy(types, spec).policy, spec)
     # x's episodes are i.i.d. given its type (it always restarts and ignores y): draw several
     # at once, compactly stored, and feed them one by one.
-    per_draw = max(1, min(episodes, sample_rows // N))
+    per_draw = _episodes_per_draw(episodes, N, sample_rows)
     for e in range(episodes):
-        on_episode(e, _inferred(inference, state))
+        on_episode(e, _inferred(inference, state, with_posterior))
         j = e % per_draw
         if j == 0:
             n_draw = min(per_draw, episodes - e)
@@ -184,6 +190,7 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
         full = None if cache_dir is None else (lambda cands: cached_value_table(cands, types, spec, "G", cache_dir))
         returns = ExpectedReturns(mdps, T, full_table=full)
         last = {}
+        reads_posterior = "theta_posterior" in policy.in_keys
         scored = torch.zeros(E, dtype=torch.bool)
         scored[torch.tensor(cfg.scored) - 1] = True
 
@@ -194,9 +201,9 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
             if not scored[e]:
                 return
             G = torch.empty(N, dtype=torch.float64, device=device)
-            # rows whose estimate (and so policy) did not change keep their G
+            # rows whose estimate (and so policy, unless it reads the posterior) did not change keep their G
             changed = torch.ones(N, dtype=torch.bool, device=device)
-            if last and "theta_posterior" not in inferred.keys():
+            if last and not reads_posterior:
                 changed = (theta_e != last["theta"]).any(-1)
                 G[~changed] = last["G"][~changed]
             if changed.any():
@@ -210,8 +217,6 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
             last.update(theta=theta_e, G=G)
             curves(totals, thetas, e)
 
-        per_draw = max(1, min(E, sample_rows // N))
-        reads_posterior = "theta_posterior" in getattr(policy, "in_keys", [])
         if reads_posterior or cache_dir is None:
             progress = bar(E, "test phase (exact)")
 
@@ -220,7 +225,7 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
                 if progress is not None:
                     progress.update(1)
 
-            _inference_pass(inference, spec, types, type_idx, E, seed, sample_rows, on_episode)
+            _inference_pass(inference, spec, types, type_idx, E, seed, sample_rows, on_episode, reads_posterior)
         else:
             def compute():
                 progress = bar(E, "test phase: inference (exact)")
@@ -234,7 +239,7 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
                 _inference_pass(inference, spec, types, type_idx, E, seed, sample_rows, collect)
                 return out.cpu()
 
-            key = _inference_key(inference, spec, types, R, E, seed, per_draw, device)
+            key = _inference_key(inference, spec, types, R, E, seed, _episodes_per_draw(E, N, sample_rows), device)
             inferred_thetas = cached("inference_pass", key, compute, cache_dir).to(device)
             progress = bar(E, "test phase: returns (exact)")
             for e in range(E):

@@ -36,6 +36,11 @@ class ProtocolResults:
         """The 1-based episodes with totals (all of them unless the run scored a subset)."""
         return (torch.isfinite(self.totals).all(1).all(0).nonzero()[:, 0] + 1).tolist()
 
+    def reported_episodes(self, episodes=DEFAULT_REPORT_EPISODES) -> list[int]:
+        """The requested episodes that the run scored, and its last scored one (the heat maps')."""
+        scored = self.scored_episodes
+        return sorted({e for e in episodes if e in scored} | set(scored[-1:]))
+
     @property
     def regret(self) -> torch.Tensor:
         """``G_{theta_test}(pi*_{theta_test}) - total``, (K, R, E)."""
@@ -60,16 +65,16 @@ class ProtocolResults:
         }
 
     def summary(self, episodes=DEFAULT_REPORT_EPISODES) -> dict:
-        """The curves at the given episodes (those within the protocol), plus sizes and timing."""
+        """The curves at the given episodes (those the run scored, and its last scored one), plus sizes
+        and timing."""
         curves = self.curves()
-        scored = self.scored_episodes
-        at = [e for e in episodes if e in scored] or scored[-1:]
+        at = self.reported_episodes(episodes)
         return {
             "mode": self.mode,
             "types": int(self.totals.shape[0]),
             "runs": int(self.totals.shape[1]),
             "episodes": self.episodes,
-            "scored_episodes": len(scored),
+            "scored_episodes": len(self.scored_episodes),
             "wall_time_s": round(self.wall_time, 2),
             "optimal_avg": float(self.optimal.mean()),
             "optimal_worst": float(self.optimal.min()),
