@@ -44,7 +44,8 @@ def x_policy(theta: torch.Tensor) -> torch.Tensor:
 def sample_runs(theta: torch.Tensor, episodes: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     """x's episodes (N, E, T) for each row of theta, all drawn in one batched call."""
     g = torch.Generator().manual_seed(seed)
-    cells, actions = sample_partner_episode(x_policy(theta).repeat_interleave(episodes, 0), SPEC, g)
+    sampler = PartnerSampler(x_policy(theta), SPEC)  # alias tables once per type, rows by type index
+    cells, actions = sampler.sample(torch.arange(len(theta)).repeat_interleave(episodes), g)
     return cells.view(len(theta), episodes, -1), actions.view(len(theta), episodes, -1)
 
 
@@ -293,6 +294,17 @@ def test_bayes_custom_grid_and_update_modes_agree():
     step = BayesInference(SPEC, grid_points=grid, update_every="step")
     assert episode.posterior_size == step.posterior_size == 81
     torch.testing.assert_close(episode.infer(cells, actions), step.infer(cells, actions), rtol=0, atol=1e-10)
+    # the per-step path (observe, as the transform calls it), not the vectorised observe_episode
+    N, E, T = cells.shape
+    everyone = torch.ones(N, dtype=torch.bool)
+    state = step.new_partner(step.init_state(N), everyone)
+    for e in range(E):
+        state = step.start_episode(state, everyone)
+        for t in range(T):
+            state = step.observe(state, torch.full((N,), t), cells[:, e, t], actions[:, e, t])
+        state = step.end_episode(state, everyone)
+        torch.testing.assert_close(step.estimate(state), episode.infer(cells[:, : e + 1], actions[:, : e + 1])[:, -1],
+                                   rtol=0, atol=1e-10)
 
 
 # ----------------------------------------------------------------------------- one interface, two paths

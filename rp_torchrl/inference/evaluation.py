@@ -14,7 +14,7 @@ from typing import Callable
 import torch
 
 from ..game.kernels import single_agent_kernel
-from ..game.sampling import sample_partner_episode
+from ..game.sampling import PartnerSampler
 from ..game.soft_bellman import expected_feature_counts, soft_bellman_policy
 from ..game.spec import GameSpec, check_theta
 from .base import TypeInference
@@ -71,7 +71,8 @@ def simulate_inference(modules: dict[str, TypeInference], theta_true: torch.Tens
     """
     theta_true = check_theta(theta_true, "theta_true").reshape(-1, 2).to(torch.float64)
     N, device = theta_true.shape[0], theta_true.device
-    policy = soft_bellman_policy(theta_true, spec).policy
+    # alias tables once per partner; each chunk samples rows by partner index
+    sampler = PartnerSampler(soft_bellman_policy(theta_true, spec).policy, spec)
     everyone = torch.ones(N, dtype=torch.bool, device=device)
     states = {name: m.new_partner(m.init_state(N, device), everyone, theta_true) for name, m in modules.items()}
     out = {name: [m.estimate(states[name])] for name, m in modules.items()}
@@ -79,7 +80,7 @@ def simulate_inference(modules: dict[str, TypeInference], theta_true: torch.Tens
     done = 0
     while done < episodes:
         n_ep = min(per_chunk, episodes - done)
-        x_cells, x_actions = sample_partner_episode(policy.repeat_interleave(n_ep, 0), spec, generator)
+        x_cells, x_actions = sampler.sample(torch.arange(N, device=device).repeat_interleave(n_ep), generator)
         x_cells, x_actions = x_cells.view(N, n_ep, -1), x_actions.view(N, n_ep, -1)  # row n * n_ep + j
         for j in range(n_ep):
             for name, m in modules.items():
