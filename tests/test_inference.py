@@ -408,3 +408,17 @@ def test_mce_refuses_partial_episodes():
     module = MCEIRLInference(SPEC)
     with pytest.raises(ValueError, match="whole episodes of game.horizon = 500"):
         module.infer(torch.zeros(1, 1, 100, dtype=torch.long), torch.zeros(1, 1, 100, dtype=torch.long))
+
+
+@pytest.mark.parametrize("emit", ["mean", "map"])
+def test_bayes_estimate_and_posterior_in_one_call_equal_the_two_calls(emit):
+    cells, actions = sample_runs(types([0.2, -0.5], [-0.7, 0.9]), 2, seed=3)
+    module = BayesInference(SPEC, grid_step=0.25, emit=emit)
+    everyone = torch.ones(2, dtype=torch.bool)
+    state = module.new_partner(module.init_state(2), everyone)
+    for e in range(2):
+        state = module.end_episode(module.observe_episode(module.start_episode(state, everyone), cells[:, e],
+                                                          actions[:, e]), everyone)
+    theta, posterior = module.estimate_and_posterior(state)
+    assert torch.equal(theta, module.estimate(state)) and torch.equal(posterior, module.posterior(state))
+    assert not torch.equal(posterior, torch.full_like(posterior, 1 / 81))  # the episodes moved it

@@ -42,13 +42,13 @@ class ThetaTransform(Transform):
 
     # ------------------------------------------------------------ writing
     def _write(self, td: TensorDictBase) -> TensorDictBase:
-        theta = self.inference.estimate(self._state)
+        theta, posterior = self.inference.estimate_and_posterior(self._state)
         obs = td.get(self.observation_key)
         theta = theta.to(device=obs.device, dtype=obs.dtype)
         td.set(self.out_key, theta)
         td.set(self.augmented_key, torch.cat([obs, theta], -1))
         if self.inference.posterior_size is not None:
-            td.set(self.posterior_key, self.inference.posterior(self._state).to(device=obs.device, dtype=obs.dtype))
+            td.set(self.posterior_key, posterior.to(device=obs.device, dtype=obs.dtype))
         return td
 
     # ------------------------------------------------------------ env hooks

@@ -108,10 +108,10 @@ def check_compatible(mode: str, inference: TypeInference) -> None:
 
 
 def _inferred(inference: TypeInference, state: TensorDict, with_posterior: bool) -> TensorDict:
-    out = TensorDict(theta_t=inference.estimate(state), batch_size=state.batch_size)
-    if with_posterior and inference.posterior_size is not None:
-        out.set("theta_posterior", inference.posterior(state))
-    return out
+    if not (with_posterior and inference.posterior_size is not None):
+        return TensorDict(theta_t=inference.estimate(state), batch_size=state.batch_size)
+    theta, posterior = inference.estimate_and_posterior(state)
+    return TensorDict(theta_t=theta, theta_posterior=posterior, batch_size=state.batch_size)
 
 
 def _episodes_per_draw(episodes: int, rows: int, sample_rows: int) -> int:

@@ -84,6 +84,11 @@ class TypeInference(nn.Module):
         """Posterior weights over the module's grid, (N, posterior_size), or None."""
         return None
 
+    def estimate_and_posterior(self, state: TensorDict) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(estimate(state), posterior(state))``; modules whose estimate is made from the posterior
+        override it to compute the posterior once (the transform asks for both at every step)."""
+        return self.estimate(state), self.posterior(state)
+
     # --- whole episodes ------------------------------------------------------
     def observe_episode(self, state: TensorDict, x_cells: torch.Tensor, x_actions: torch.Tensor) -> TensorDict:
         """Record one whole episode per element (N, T). Subclasses vectorise this; the default

@@ -142,9 +142,16 @@ class BayesInference(TypeInference):
         return torch.softmax(state["log_likelihood"], dim=-1)
 
     def estimate(self, state: TensorDict) -> torch.Tensor:
+        return self._estimate(state, self.posterior(state) if self.emit == "mean" else None)
+
+    def estimate_and_posterior(self, state: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
+        posterior = self.posterior(state)
+        return self._estimate(state, posterior), posterior
+
+    def _estimate(self, state: TensorDict, posterior: torch.Tensor | None) -> torch.Tensor:
         grid = self.grid.to(state["log_likelihood"].device)
         if self.emit == "mean":
-            return self.posterior(state) @ grid
+            return posterior @ grid
         log_lik = state["log_likelihood"]
         near_best = log_lik >= log_lik.amax(-1, keepdim=True) - MAP_TIE_TOL
         return grid[near_best.to(torch.uint8).argmax(-1)]  # argmax returns the first (lowest) index
