@@ -299,3 +299,13 @@ def test_factored_episode_totals_match_the_generic_propagation_across_chunks():
     for pi in (stochastic, torch.nn.functional.one_hot(table, 5).to(torch.float64)):
         generic = TabularMDP.episode_totals(mdp, pi, 60)
         torch.testing.assert_close(mdp.episode_totals(pi, 60, chunk=3), generic, rtol=0, atol=1e-10)
+
+
+def test_first_argmin_is_the_one_tie_rule():
+    """Scores within the tolerance of the minimum tie and the lowest index wins; outside it, the minimum."""
+    from rp_torchrl.game import first_argmin
+
+    scores = torch.tensor([[3.0, 1.0 + 5e-10, 1.0, 2.0], [0.0, 0.0, -1e-8, 0.0], [2.0, 2.0, 2.0, 2.0]],
+                          dtype=torch.float64)
+    assert first_argmin(scores).tolist() == [1, 2, 0]
+    assert first_argmin(scores, tie_tol=0.0).tolist() == [2, 2, 0]

@@ -40,10 +40,16 @@ def policy_probs(policy: torch.Tensor, num_actions: int, dtype=torch.float64) ->
     return policy.to(dtype)
 
 
+def first_argmin(scores: torch.Tensor, tie_tol: float = TIE_TOL) -> torch.Tensor:
+    """Along the last dimension, the lowest index among the scores within ``tie_tol`` of the
+    minimum: the one tie rule of SPEC.md (actions, pool points, candidates, grid points)."""
+    near_best = scores <= scores.amin(-1, keepdim=True) + tie_tol
+    return near_best.to(torch.uint8).argmax(-1)  # argmax returns the first maximal index
+
+
 def greedy_policy(q: torch.Tensor, tie_tol: float = TIE_TOL) -> torch.Tensor:
     """Lowest action among those whose value lies within ``tie_tol`` of the state's maximum."""
-    near_best = q >= q.amax(-1, keepdim=True) - tie_tol
-    return near_best.to(torch.uint8).argmax(-1)  # argmax returns the first maximal index
+    return first_argmin(-q, tie_tol)  # negation is exact: the same ties as q >= max - tol
 
 
 def evaluate_policy(mdp: TabularMDP, policy: torch.Tensor) -> torch.Tensor:

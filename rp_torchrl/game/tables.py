@@ -17,7 +17,7 @@ from typing import Callable
 import torch
 
 from .mdp import gathering_mdp
-from .solvers import BestResponse, best_response, discounted_return, episode_return
+from .solvers import TIE_TOL, BestResponse, best_response, discounted_return, episode_return, first_argmin
 from .spec import GameSpec, check_theta
 
 log = logging.getLogger(__name__)
@@ -73,9 +73,9 @@ def regret_table(values: torch.Tensor, optimal: torch.Tensor) -> torch.Tensor:
     return optimal[:, None] - values
 
 
-def pick_min(scores: torch.Tensor, tie_tol: float = 1e-9) -> int:
-    """Index of the smallest score; scores within ``tie_tol`` of it tie and the lowest index wins."""
-    return int((scores <= scores.min() + tie_tol).nonzero()[0, 0])
+def pick_min(scores: torch.Tensor, tie_tol: float = TIE_TOL) -> int:
+    """Index of the smallest score of a vector; scores within ``tie_tol`` of it tie and the lowest index wins."""
+    return int(first_argmin(scores.reshape(-1), tie_tol))
 
 
 # ---------------------------------------------------------------------- cache

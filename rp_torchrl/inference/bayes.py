@@ -23,6 +23,7 @@ import torch
 from tensordict import TensorDict
 
 from ..game.soft_bellman import soft_bellman_policy
+from ..game.solvers import first_argmin
 from ..game.spec import NUM_ACTIONS, GameSpec, check_theta, theta_grid
 from .base import UPDATE_MODES, TypeInference, check_trajectories
 
@@ -152,6 +153,4 @@ class BayesInference(TypeInference):
         grid = self.grid.to(state["log_likelihood"].device)
         if self.emit == "mean":
             return posterior @ grid
-        log_lik = state["log_likelihood"]
-        near_best = log_lik >= log_lik.amax(-1, keepdim=True) - MAP_TIE_TOL
-        return grid[near_best.to(torch.uint8).argmax(-1)]  # argmax returns the first (lowest) index
+        return grid[first_argmin(-state["log_likelihood"], MAP_TIE_TOL)]  # ties: the lowest grid index

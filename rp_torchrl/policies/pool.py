@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from ..game.solvers import first_argmin
 from ..game.spec import GameSpec, check_theta, grid_points_per_side, theta_grid
 from ..game.tables import best_responses, cached
 from .base import TypeConditionedPolicy
@@ -12,9 +13,7 @@ from .base import TypeConditionedPolicy
 def nearest_grid_index(theta: torch.Tensor, points: torch.Tensor, tie_tol: float = 1e-12) -> torch.Tensor:
     """``argmin_k |theta - points[k]|_2`` per row; equidistant points (within ``tie_tol``) go to
     the lowest index (SPEC.md: row-major, theta_1 outer, both ascending)."""
-    d = torch.cdist(theta.to(points.dtype).reshape(-1, 2), points)
-    near = d <= d.amin(-1, keepdim=True) + tie_tol
-    return near.to(torch.uint8).argmax(-1)  # first True
+    return first_argmin(torch.cdist(theta.to(points.dtype).reshape(-1, 2), points), tie_tol)
 
 
 class PoolPolicy(TypeConditionedPolicy):

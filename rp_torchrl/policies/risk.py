@@ -30,7 +30,7 @@ import torch
 from tensordict import TensorDictBase
 
 from ..game.mdp import gathering_mdp
-from ..game.solvers import episode_return
+from ..game.solvers import TIE_TOL, episode_return, first_argmin
 from ..game.spec import GameSpec, check_theta, grid_points_per_side, theta_grid
 from ..game.tables import best_responses, cached, cached_value_table, regret_table
 from .base import TypeConditionedPolicy
@@ -40,7 +40,6 @@ log = logging.getLogger(__name__)
 
 RULES = ("risk", "minimax")
 POLICY_UPDATES = ("episode", "step")
-TIE_TOL = 1e-9  # scores within this of the row's best tie; the lowest candidate index wins
 # elements of one (rows, credible points, candidates) block in the minimax score: ~32 MB of float64
 MINIMAX_BLOCK = 1 << 22
 DEFAULT_GRID_STEP = 0.1  # BayesInference's default grid, Theta_0.1
@@ -79,8 +78,7 @@ def check_level(level: float) -> float:
 
 def pick_min_rows(scores: torch.Tensor, tie_tol: float = TIE_TOL) -> torch.Tensor:
     """Per row of ``scores`` (N, P): the lowest index among those within ``tie_tol`` of the row's minimum, (N,)."""
-    near_best = scores <= scores.amin(-1, keepdim=True) + tie_tol
-    return near_best.to(torch.uint8).argmax(-1)  # argmax returns the first maximal index
+    return first_argmin(scores, tie_tol)
 
 
 def expected_regret(posterior: torch.Tensor, regret: torch.Tensor) -> torch.Tensor:
