@@ -193,8 +193,9 @@ def test_scoring_a_subset_of_episodes_changes_nothing_else(tmp_path):
     assert torch.equal(part.totals[..., [0, 1, 3]], full.totals[..., [0, 1, 3]])
     assert torch.isnan(part.totals[..., [2, 4, 5]]).all()
     summary = part.summary(episodes=(1, 3, 6))
-    assert set(summary["at_episode"]) == {"1", "4"} and summary["scored_episodes"] == 3
-    assert report.reported_episodes(part, (1, 3, 6)) == [1, 4]
+    assert set(summary["at_episode"]) == {"1"} and summary["scored_episodes"] == 3
+    assert set(part.summary(episodes=(3, 6))["at_episode"]) == {"4"}  # none scored: the last scored one
+    assert report.reported_episodes(part, (1, 3, 6)) == [1, 4]  # the table adds the heat maps' episode
     assert all(np.isfinite(v) for stats in summary["at_episode"].values() for v in stats.values())
     single = ProtocolResults(types=part.types, totals=part.totals[:, :1], thetas=part.thetas[:, :1],
                              optimal=part.optimal)  # one run: no interval, null (not NaN) in report.json

@@ -65,10 +65,11 @@ class ProtocolResults:
         }
 
     def summary(self, episodes=DEFAULT_REPORT_EPISODES) -> dict:
-        """The curves at the given episodes (those the run scored, and its last scored one), plus sizes
-        and timing."""
+        """The curves at the given episodes that the run scored (else at its last scored one), plus
+        sizes and timing."""
         curves = self.curves()
-        at = self.reported_episodes(episodes)
+        # the requested episodes the run scored (the report adds the last scored one for its heat maps)
+        at = [e for e in episodes if e in self.scored_episodes] or self.scored_episodes[-1:]
         return {
             "mode": self.mode,
             "types": int(self.totals.shape[0]),
