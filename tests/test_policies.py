@@ -11,7 +11,8 @@ from rp_torchrl.envs import GatheringEnv, ThetaTransform
 from rp_torchrl.game import GameSpec, discounted_return, gathering_mdp, theta_grid
 from rp_torchrl.game.tables import best_responses
 from rp_torchrl.inference import FixedInference, OracleInference, RandomInference
-from rp_torchrl.policies import BestResponsePolicy, PoolPolicy, fixed_candidate, fixed_policy, nearest_grid_index
+from rp_torchrl.policies import (BestResponsePolicy, PoolPolicy, fixed_candidate, fixed_policy, j_regret_table,
+                                 nearest_grid_index)
 
 SPEC = GameSpec()
 
@@ -65,20 +66,29 @@ def small_choice(tmp_path_factory):
     return {c: fixed_candidate(c, SPEC, candidate_step=0.5, type_step=0.5, cache_dir=cache) for c in ("minimax", "mean")}
 
 
-def test_fixed_choices_are_optimal_on_the_full_candidate_table(small_choice):
+@pytest.fixture(scope="module")
+def small_regret():
+    """The full (types, candidates) J-regret table over Theta_0.5, which the choices never build."""
+    return j_regret_table(theta_grid(0.5), theta_grid(0.5), SPEC)[1]
+
+
+def test_fixed_choices_are_optimal_on_the_full_candidate_table(small_choice, small_regret):
     mm, best = small_choice["minimax"], small_choice["mean"]
-    regret = mm.regret  # (types, candidates), identical for both criteria
-    assert torch.equal(regret, best.regret)
+    regret = small_regret
     worst, mean = regret.amax(0), regret.mean(0)
     assert (worst[mm.index] <= worst + 1e-9).all()
     assert (mean[best.index] <= mean + 1e-9).all()
     # SPEC.md's tie rule: among candidates within 1e-9 of the best, the lowest grid index
     assert mm.index == int((worst <= worst.min() + 1e-9).nonzero()[0])
     assert best.index == int((mean <= mean.min() + 1e-9).nonzero()[0])
+    # the choices carry their candidate's exact regrets
+    assert mm.worst_regret == pytest.approx(float(worst[mm.index]), abs=1e-9)
+    assert best.mean_regret == pytest.approx(float(mean[best.index]), abs=1e-9)
+    assert torch.equal(mm.table, best_responses(theta_grid(0.5), SPEC).policy[mm.index])
 
 
-def test_regret_table_entries_are_j_regrets(small_choice):
-    regret = small_choice["minimax"].regret
+def test_regret_table_entries_are_j_regrets(small_regret):
+    regret = small_regret
     types = candidates = theta_grid(0.5)
     assert regret.shape == (25, 25)
     assert (regret > -1e-8).all()  # no policy beats the best response
@@ -100,11 +110,11 @@ def test_fixed_policy_ignores_theta(small_choice, tmp_path):
 
 @pytest.mark.slow
 def test_fixedmm_and_fixedbest_on_the_paper_grid(tmp_path):
-    """The 441 x 441 J-regret table (minutes): the picks are optimal on it."""
+    """The paper's picks (a minute by branch and bound): FixedMM = pi* of (-0.2, 0), FixedBest = pi* of (-0.3, -0.3)."""
     mm = fixed_candidate("minimax", SPEC, cache_dir=tmp_path)
-    best = fixed_candidate("mean", SPEC, cache_dir=tmp_path)
-    worst, mean = mm.regret.amax(0), mm.regret.mean(0)
-    assert (worst[mm.index] <= worst + 1e-9).all() and (mean[best.index] <= mean + 1e-9).all()
+    best = fixed_candidate("mean", SPEC, cache_dir=tmp_path)  # a cache hit: both were picked together
+    torch.testing.assert_close(mm.theta, torch.tensor([-0.2, 0.0], dtype=torch.float64), rtol=0, atol=1e-12)
+    torch.testing.assert_close(best.theta, torch.tensor([-0.3, -0.3], dtype=torch.float64), rtol=0, atol=1e-12)
 
 
 # ------------------------------------------------------------- in the pipeline

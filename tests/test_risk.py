@@ -61,9 +61,9 @@ def test_regret_table_is_the_exact_g_regret_and_is_cached(risk, cache):
     expected = optimal[:, None] - value_table(cand, grid, SPEC, "G")
     assert torch.allclose(risk.regret, expected, atol=1e-9, rtol=0)
     assert torch.equal(risk.tables, cand)
-    assert len(list(cache.glob("g_regret-*.pt"))) == 1
+    assert len(list(cache.glob("G_table-*.pt"))) == 1
     again = g_regret_table(grid, cand, SPEC, cache)  # a hit: same file, same table
-    assert torch.equal(again, risk.regret) and len(list(cache.glob("g_regret-*.pt"))) == 1
+    assert torch.equal(again, risk.regret) and len(list(cache.glob("G_table-*.pt"))) == 1
 
 
 # ---------------------------------------------------------------- the risk rule

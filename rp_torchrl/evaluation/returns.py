@@ -3,14 +3,22 @@
 Along a protocol the same (type, stationary policy) pairs recur episode after episode (a pool
 has few members; a converged estimate stops changing the greedy table), so each distinct pair
 is solved once (:func:`rp_torchrl.game.episode_return`, exact) and looked up afterwards.
+
+A pool's members are solved per member for all the types that need it
+(:meth:`FactoredMDP.shared_policy_sums`, the arithmetic of :func:`rp_torchrl.game.tables.value_table`),
+so a protocol with the cached full table and one without give the same totals bit for bit.
 """
 
 from __future__ import annotations
 
+import hashlib
+
 import torch
 
+from ..game.kernels import kernel_canonical_actions
 from ..game.mdp import FactoredMDP
 from ..game.solvers import episode_return
+from ..game.tables import parallel_map
 
 
 class ExpectedReturns:
@@ -21,7 +29,8 @@ class ExpectedReturns:
         (e.g. from the disk cache) instead of solving the pairs as they come."""
         self.mdps, self.horizon, self.rows_per_batch = mdps, horizon, rows_per_batch
         self.full_table = full_table
-        self._by_table: dict[bytes, float] = {}
+        self._by_table: dict[bytes, float] = {}  # digest of (type, canonical table) -> G
+        self._canon: torch.Tensor | None = None  # (A, C) canonical action of each action at each cell
         self._by_candidate: torch.Tensor | None = None  # (K, P) dense memo, NaN = not yet solved
         self.solved = 0  # number of G evaluations so far (for logging)
 
@@ -33,10 +42,35 @@ class ExpectedReturns:
         self.solved += len(type_idx)
         return torch.cat(out) if out else torch.empty(0, dtype=torch.float64, device=tables.device)
 
+    def _solve_members(self, type_idx: torch.Tensor, member: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
+        """G of ``candidates[member[i]]`` at type ``type_idx[i]``: one call per member for all its types
+        (one torch thread, as :func:`~rp_torchrl.game.tables.value_table` computes its columns)."""
+        if not self.mdps.is_stencil:
+            return self._solve(type_idx, candidates[member])
+        out = torch.empty(len(type_idx), dtype=torch.float64, device=candidates.device)
+        groups = [(member == m).nonzero()[:, 0] for m in torch.unique(member)]
+        values = parallel_map(lambda rows: self.mdps.select(type_idx[rows]).shared_policy_sums(
+            candidates[member[rows[0]]][None], self.horizon)[:, 0], groups, threads=1)
+        for rows, v in zip(groups, values):
+            out[rows] = v
+        self.solved += len(type_idx)
+        return out
+
     def of_tables(self, type_idx: torch.Tensor, tables: torch.Tensor) -> torch.Tensor:
-        """G for rows (type index (N,), table (N, S))."""
-        keys = torch.cat([type_idx[:, None].to(torch.int64), tables.to(torch.int64)], 1).to(torch.int16).cpu().numpy()
-        raw = [row.tobytes() for row in keys]
+        """G for rows (type index (N,), table (N, S)).
+
+        Tables are first made canonical (each action replaced by the lowest one with the same kernel
+        row at y's cell: :func:`~rp_torchrl.game.kernels.canonical_actions`), which changes no G, so
+        that tables differing only between such actions are solved once; a pair is remembered by a
+        128-bit digest of (type, canonical table), so a long run's memo stays small.
+        """
+        if self._canon is None:
+            self._canon = kernel_canonical_actions(self.mdps.agent_kernel).to(tables.device)  # (A, C)
+            C = self.mdps.agent_kernel.shape[-1]
+            self._y_cell = torch.arange(tables.shape[-1], device=tables.device) % C  # s = x * C + y
+        tables = self._canon[tables.long(), self._y_cell.expand_as(tables)]
+        keys = torch.cat([type_idx[:, None].to(torch.int64), tables], 1).to(torch.int16).cpu().numpy()
+        raw = [hashlib.blake2b(row.tobytes(), digest_size=16).digest() for row in keys]
         missing = {}
         for i, key in enumerate(raw):
             if key not in self._by_table and key not in missing:
@@ -60,6 +94,6 @@ class ExpectedReturns:
         todo = torch.isnan(values)
         if todo.any():
             pairs = torch.unique(torch.stack([type_idx[todo], choice[todo]], 1), dim=0)
-            memo[pairs[:, 0], pairs[:, 1]] = self._solve(pairs[:, 0], candidates[pairs[:, 1]])
+            memo[pairs[:, 0], pairs[:, 1]] = self._solve_members(pairs[:, 0], pairs[:, 1], candidates)
             values = memo[type_idx, choice]
         return values

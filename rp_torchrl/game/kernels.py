@@ -91,3 +91,27 @@ def start_distribution(spec: GameSpec, batch_shape=(), dtype=torch.float64, devi
     d0 = torch.zeros(*batch_shape, spec.num_states, dtype=dtype, device=device)
     d0[..., spec.start_state] = 1.0
     return d0
+
+
+def canonical_actions(spec: GameSpec, device=None) -> torch.Tensor:
+    """``canon[a, c]``: the lowest action whose kernel row at cell ``c`` equals action ``a``'s, (A, C) int64.
+
+    On an edge some actions move alike (on the top row "up" is blocked and so is "stay"): two such
+    actions give y the same next-cell law, and y's reward ignores its action, so two tables of y that
+    differ only by such actions have the same J and G everywhere. Mapping each table entry to its
+    canonical action lets an evaluator compute G once for all of them.
+    """
+    return kernel_canonical_actions(single_agent_kernel(spec, device=device))
+
+
+def kernel_canonical_actions(P: torch.Tensor) -> torch.Tensor:
+    """:func:`canonical_actions` of a kernel ``P[a, c, c']`` (A, C, C): (A, C) int64."""
+    same = (P[:, None] == P[None, :]).all(-1)  # (A, A', C): a and a' have one kernel row at c
+    return same.to(torch.uint8).argmax(1)  # the first such a'
+
+
+def canonical_table(tables: torch.Tensor, spec: GameSpec) -> torch.Tensor:
+    """Tables of y (..., S) with every action replaced by its canonical one (:func:`canonical_actions`)."""
+    canon = canonical_actions(spec, tables.device)
+    y_cell = torch.arange(spec.num_states, device=tables.device) % spec.num_cells  # s = x * C + y
+    return canon[tables.long(), y_cell.expand_as(tables)]

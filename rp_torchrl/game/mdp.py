@@ -11,12 +11,20 @@ Every solver in :mod:`rp_torchrl.game.solvers` is written against the three oper
 
 A policy is given to the operators as probabilities ``pi[b, s, a]`` (a deterministic table is
 one-hot); ``s = x * C + y`` in the factored MDP.
+
+Each agent moves at most to a neighbouring cell, so in the factored MDP one step of either agent
+is a 5-point stencil (:func:`stencil_weights`). The episode totals G, and partial sums of J's
+series, are computed backwards with those stencils (:meth:`FactoredMDP.discounted_sums` for any
+(MDP, policy) pairs; :meth:`FactoredMDP.shared_policy_sums` for every MDP with each of a few
+deterministic tables, where y's step becomes a GEMM).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 
@@ -149,12 +157,98 @@ class FactoredMDP(TabularMDP):
         return torch.cat(out, 0)
 
     def episode_totals(self, pi: torch.Tensor, horizon: int, chunk: int = 64) -> torch.Tensor:
-        """``sum_{t=1}^{H} E[R(s_t)]`` under ``pi`` (B, S, A), exact, (B,).
+        """``G = sum_{t=1}^{H} E[R(s_t)] = D_0 . sum_{t<H} P_pi^t R`` under ``pi`` (B, S, A), exact, (B,).
+
+        Evaluated backwards, ``V_{t+1} = R + P_pi V_t``, with both agents' moves as 5-point stencils
+        (:func:`stencil_weights`): a step costs ~10 multiply-adds per joint state instead of ~50
+        for the dense (C, C) blocks of :meth:`episode_totals_reference`; chunks of ``chunk`` MDPs
+        keep the weights in cache. Falls back to the reference where a kernel leaves the stencil.
+        """
+        if not self.is_stencil:
+            return self.episode_totals_reference(pi, horizon, chunk)
+        return self.discounted_sums(pi, horizon, chunk=chunk)
+
+    @property
+    def is_stencil(self) -> bool:
+        """Whether every move of both agents stays within a cell's 5-point neighbourhood (SPEC.md's kernel)."""
+        if not hasattr(self, "_is_stencil"):
+            n = _grid_side(self.num_cells)
+            self._is_stencil = n is not None and _covers(self.agent_kernel, n) and _covers(self.partner_kernel, n)
+        return self._is_stencil
+
+    def discounted_sums(self, pi: torch.Tensor, steps: int, *, discount: float = 1.0,
+                        reward: torch.Tensor | None = None,
+                        chunk: int = 64) -> torch.Tensor:
+        """``D_0 . sum_{t<T} (discount P_pi)^t r`` per MDP, (B,): G for ``discount=1, T=H, r=R``, a
+        T-step partial sum of J's series for ``discount=gamma``. ``r`` (B, S) defaults to ``reward``.
+
+        Layout (x, y, b): the MDP index is innermost, so each stencil term is one contiguous
+        multiply-add over the whole chunk, and a shift of x or y is a slice of a zero-padded buffer.
+        """
+        B, C = pi.shape[0], self.num_cells
+        n = _grid_side(C)
+        reward = (self.reward if reward is None else reward).to(torch.float64)
+        out = torch.empty(B, dtype=torch.float64, device=pi.device)
+        for lo in range(0, B, chunk):
+            hi = min(lo + chunk, B)
+            wx = stencil_weights(self.partner_kernel[lo:hi], n).permute(0, 2, 1)[:, :, None]  # (5, x, 1, b)
+            # y's kernel given x's cell, P_pi[(x, y), y'] = sum_a pi P[a, y, y'], as stencil weights (5, x, y, b)
+            y_rows = torch.einsum("bxya,ayz->bxyz", pi[lo:hi].reshape(hi - lo, C, C, -1).to(torch.float64),
+                                  self.agent_kernel)
+            wy = (discount * stencil_weights(y_rows, n)).permute(0, 2, 3, 1).contiguous()
+            r = _xyb(reward[lo:hi], C)
+            v, _ = _backward_sums(r, wx.contiguous(), steps, n, lambda u, out: _stencil_y(wy, u, r, n, out), y_pad=n)
+            out[lo:hi] = (_xyb(self.start[lo:hi].to(torch.float64), C) * v).sum((0, 1))
+        return out
+
+    def shared_policy_sums(self, tables: torch.Tensor, steps: int, *, discount: float = 1.0,
+                           reward: Callable[[int], torch.Tensor] | None = None, chunk: int = 96,
+                           with_bounds: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``out[b, p] = D_0 . sum_{t<T} (discount P_p)^t r`` for every MDP b and deterministic table
+        ``tables[p]`` (P, S), (B, P); ``reward(p)`` (B, S) defaults to ``reward``.
+
+        ``with_bounds`` (discount < 1) also returns ``lo, hi`` (B, P) that bound the rest of the
+        series, ``D_0 . sum_{t>=T} (discount P)^t r``: with ``delta = (discount P)^(T-1) r`` the last
+        term, ``sum_{j>=1} (discount P)^j delta`` lies in ``discount / (1 - discount) [min delta, max delta]``
+        because P is stochastic (MacQueen's bounds).
+
+        One policy at a time for all MDPs of a chunk: y's kernel given x's cell is then the same
+        (C, C) block for every MDP, so y's step is one GEMM per x-cell (fused with the ``+ r``) and
+        only x's step, which depends on the MDP, is a stencil.
+        """
+        if not self.is_stencil:
+            raise ValueError("shared_policy_sums needs kernels whose moves stay within the 5-point neighbourhood")
+        B, C = self.batch_size, self.num_cells
+        n = _grid_side(C)
+        cells = torch.arange(C, device=tables.device)
+        wx_all = stencil_weights(self.partner_kernel, n).permute(0, 2, 1)[:, :, None]  # (5, x, 1, B)
+        start = _xyb(self.start.to(torch.float64), C)
+        shared_r = None if reward is not None else _xyb(self.reward.to(torch.float64), C)
+        out = torch.empty(B, len(tables), dtype=torch.float64, device=tables.device)
+        lo_b, hi_b = torch.empty_like(out), torch.empty_like(out)
+        for p, table in enumerate(tables.long()):
+            y_rows = self.agent_kernel[table.reshape(C, C), cells]  # (x, y, y') = P[a(x, y), y, y']
+            r_all = shared_r if reward is None else _xyb(reward(p).to(torch.float64), C)
+            size = math.ceil(B / math.ceil(B / chunk))  # equal chunks of at most ``chunk`` MDPs
+            for lo in range(0, B, size):
+                hi = min(lo + size, B)
+                r = r_all[..., lo:hi].contiguous()
+                v, last = _backward_sums(r, wx_all[..., lo:hi].contiguous(), steps, n,
+                                         lambda u, out: torch.baddbmm(r, y_rows, u, alpha=discount, out=out), y_pad=0,
+                                         keep_last=with_bounds)
+                out[lo:hi, p] = (start[..., lo:hi] * v).sum((0, 1))
+                if with_bounds:
+                    scale = discount / (1.0 - discount)
+                    lo_b[lo:hi, p], hi_b[lo:hi, p] = scale * last.amin((0, 1)), scale * last.amax((0, 1))
+        return (out, lo_b, hi_b) if with_bounds else out
+
+    def episode_totals_reference(self, pi: torch.Tensor, horizon: int, chunk: int = 64) -> torch.Tensor:
+        """``sum_{t=1}^{H} E[R(s_t)]`` under ``pi`` (B, S, A), exact, (B,): the reference for
+        :meth:`episode_totals` (forward propagation with dense y-blocks, kept for the tests).
 
         The same forward propagation as :meth:`propagate`, with y's kernel given x's cell
         (:meth:`agent_blocks`, (C, C) per x) formed once per MDP instead of at every step: a step
-        is then two small batched matmuls (1.9x faster here than stepping with :meth:`propagate`,
-        441 MDPs, one thread); chunks of ``chunk`` MDPs keep the blocks in cache.
+        is then two small batched matmuls; chunks of ``chunk`` MDPs keep the blocks in cache.
         """
         B, C = pi.shape[0], self.num_cells
         out = torch.empty(B, dtype=torch.float64, device=pi.device)
@@ -182,6 +276,76 @@ class FactoredMDP(TabularMDP):
         P_ya = self.agent_kernel.permute(1, 0, 2).reshape(C * A_, C)
         e = (weighted @ P_ya).reshape(B, C, C)
         return (self.partner_kernel.transpose(-1, -2) @ e).reshape(B, C * C)
+
+
+
+# ---------------------------------------------------------------- 5-point stencils
+def _grid_side(C: int) -> int | None:
+    n = int(round(C**0.5))
+    return n if n * n == C else None
+
+
+def stencil_offsets(n: int) -> tuple[int, ...]:
+    """Flat-index offsets of a cell's 5-point neighbourhood on an n x n grid: itself, up, left, right, down."""
+    return (0, -n, -1, 1, n)
+
+
+def stencil_weights(M: torch.Tensor, n: int) -> torch.Tensor:
+    """``W[j, ..., c] = M[..., c, c + o_j]`` for the 5 offsets ``o_j`` of :func:`stencil_offsets`,
+    zero where ``c + o_j`` is not ``c`` or one of its grid neighbours; ``M`` (..., C, C) -> (5, ..., C)."""
+    C = n * n
+    cells = torch.arange(C, device=M.device)
+    out = []
+    for o in stencil_offsets(n):
+        target = cells + o
+        ok = (target >= 0) & (target < C) & ((target // n == cells // n) | (o % n == 0))
+        out.append(M[..., cells, target.clamp(0, C - 1)] * ok)
+    return torch.stack(out)
+
+
+def _covers(M: torch.Tensor, n: int) -> bool:
+    """Whether every row of ``M`` (..., C, C) puts all its mass on the 5-point neighbourhood."""
+    return bool(torch.allclose(stencil_weights(M, n).sum(0), M.sum(-1), rtol=0, atol=1e-15))
+
+
+def _xyb(values: torch.Tensor, C: int) -> torch.Tensor:
+    """(b, S) with ``s = x * C + y`` -> (x, y, b), contiguous."""
+    return values.reshape(-1, C, C).permute(1, 2, 0).contiguous()
+
+
+def _stencil_y(wy: torch.Tensor, padded: torch.Tensor, r: torch.Tensor, n: int, out: torch.Tensor) -> torch.Tensor:
+    """``out[x, y] = r[x, y] + sum_j wy[j, x, y] u[x, y + o_j]``; ``padded`` is ``u`` zero-padded by n along y."""
+    C = n * n
+    torch.addcmul(r, wy[0], padded[:, n : n + C], out=out)
+    for j, o in enumerate(stencil_offsets(n)[1:], 1):
+        out.addcmul_(wy[j], padded[:, n + o : n + o + C])
+    return out
+
+
+def _backward_sums(r: torch.Tensor, wx: torch.Tensor, steps: int, n: int, y_step: Callable, y_pad: int,
+                   keep_last: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """``V_T`` of ``V_1 = r``, ``V_{t+1} = y_step(sum_j wx[j] V_t[x + o_j])``: x's move as a stencil
+    (``u[x] = sum_x' Px[x, x'] V[x']``), then y's move given x's cell and ``+ r``
+    (``y_step(u padded by y_pad along y, out)``).
+
+    ``r`` (x, y, b); ``wx`` (5, x, 1, b). ``V`` is zero-padded by n cells along x, so every
+    shifted neighbour is a slice and the pads contribute 0. ``keep_last``: also return the last
+    term ``V_T - V_{T-1}`` (else None).
+    """
+    C = n * n
+    v_pad = torch.zeros((C + 2 * n,) + r.shape[1:], dtype=r.dtype, device=r.device)
+    u_pad = torch.zeros((C, C + 2 * y_pad) + r.shape[2:], dtype=r.dtype, device=r.device)
+    v, u = v_pad[n : n + C], u_pad[:, y_pad : y_pad + C]
+    v.copy_(r)
+    previous = torch.zeros_like(r) if keep_last else None
+    for t in range(steps - 1):
+        if keep_last and t == steps - 2:
+            previous.copy_(v)
+        torch.mul(wx[0], v, out=u)
+        for j, o in enumerate(stencil_offsets(n)[1:], 1):
+            u.addcmul_(wx[j], v_pad[n + o : n + o + C])
+        y_step(u_pad, v)
+    return v, (v - previous if keep_last else None)
 
 
 def _solve_block_banded(Px: torch.Tensor, A: torch.Tensor, rhs: torch.Tensor, gamma: float, w: int) -> torch.Tensor:

@@ -1,75 +1,127 @@
-"""Tables over grids of types: best responses, and the J or G of many policies at many types.
+"""Tables over grids of types: best responses, the J or G of many policies at many types, their
+regrets, and the least-regret pick among candidates, with a disk cache that cannot lie.
 
-These are the expensive, reusable computations of the protocol (FixedMM / FixedBest need the
-441 x 441 table of J, the pool and the risk-aware policies a table of G), so
-:func:`cached` keeps them on disk, keyed by everything they depend on.
+These are the expensive, reusable computations of the protocol (FixedMM / FixedBest pick by
+J-regret over Theta_0.1, the pool and the posterior-aware policies need tables of G), so every
+function takes ``cache_dir`` (None: no cache) and an optional ``progress(done, total)`` callback.
+
+* :func:`best_responses`: pi*, Q*, V* of every type.
+* :func:`value_table`: ``table[k, p]`` = J or G at type k of the deterministic policy p.
+* :func:`optimal_values`: ``J_k(pi*_k)`` or ``G_k(pi*_k)``.
+* :func:`regret_table`: ``regret[k, p] = optimal[k] - table[k, p]``.
+* :func:`regret_picks`: the candidate of least worst-case (``"minimax"``) or mean (``"mean"``)
+  J-regret, by branch and bound: the same pick as the full table, computed on a fraction of it.
+
+The cache (:func:`cached`) keys an entry by its name, its inputs and :func:`code_version` (a hash
+of the sources of ``rp_torchrl/game/``, so a change of the solver cannot be served stale
+results); entries are plain tensors with a sha256 checksum, loaded with ``weights_only=True``
+(a pickle placed in the cache cannot run), written atomically, and any entry that fails a check
+is reported with its path and recomputed.
 """
 
 from __future__ import annotations
 
 import fcntl
+import functools
 import hashlib
 import logging
+import math
 import os
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator, NamedTuple
 
 import torch
 
-from .mdp import gathering_mdp
-from .solvers import TIE_TOL, BestResponse, best_response, discounted_return, episode_return, first_argmin
+from .mdp import FactoredMDP, gathering_mdp
+from .solvers import TIE_TOL, BestResponse, best_response, first_argmin, policy_probs
 from .spec import GameSpec, check_theta
 
 log = logging.getLogger(__name__)
 
 MEASURES = ("J", "G")
+CRITERIA = ("minimax", "mean")
+CACHE_FORMAT = "rp_torchrl.cache/2"
+Progress = Callable[[int, int], None]
 
 
-def best_responses(thetas: torch.Tensor, spec: GameSpec, chunk: int = 512) -> BestResponse:
-    """pi*, Q*, V* for every type in ``thetas`` (K, 2), solved in chunks of ``chunk`` types."""
-    thetas = check_theta(thetas).to(torch.float64).reshape(-1, 2)
-    parts = [best_response(gathering_mdp(thetas[lo : lo + chunk], spec)) for lo in range(0, len(thetas), chunk)]
-    return BestResponse(torch.cat([p.policy for p in parts]), torch.cat([p.q for p in parts]),
-                        torch.cat([p.v for p in parts]), max(p.iterations for p in parts))
+# ---------------------------------------------------------------------- the tables
+def best_responses(thetas: torch.Tensor, spec: GameSpec, chunk: int = 512, *, cache_dir=None,
+                   progress: Progress | None = None, threads: int | None = 1) -> BestResponse:
+    """pi*, Q*, V* for every type in ``thetas`` (K, 2), solved in chunks of at most ``chunk`` types,
+    cached. ``threads`` workers of :func:`parallel_map` (default 1: the chunks' batched solves gain
+    nothing from a second worker on a busy 2-core machine), each with one torch thread."""
+    thetas = _types(thetas)
+
+    def compute() -> dict[str, torch.Tensor]:
+        size = min(chunk, max(1, math.ceil(len(thetas) / _threads(threads))))
+        parts = parallel_map(lambda lo: best_response(gathering_mdp(thetas[lo : lo + size], spec)),
+                             range(0, len(thetas), size), threads, progress)
+        return {"policy": torch.cat([p.policy for p in parts]), "q": torch.cat([p.q for p in parts]),
+                "v": torch.cat([p.v for p in parts]), "iterations": torch.tensor(max(p.iterations for p in parts))}
+
+    K, S, A = len(thetas), spec.num_states, 5
+    expect = {"policy": ((K, S), torch.int64), "q": ((K, S, A), torch.float64), "v": ((K, S), torch.float64),
+              "iterations": ((), torch.int64)}
+    out = cached("best_responses", (spec.to_dict(), thetas), compute, cache_dir, expect=expect)
+    return BestResponse(out["policy"], out["q"], out["v"], int(out["iterations"]))
 
 
-def value_table(policies: torch.Tensor, thetas: torch.Tensor, spec: GameSpec, measure: str = "J",
-                rows_per_batch: int = 512, progress: Callable[[int, int], None] | None = None) -> torch.Tensor:
-    """``table[k, p]``: J or G (``measure``) at type ``thetas[k]`` of the deterministic policy ``policies[p]``.
+def value_table(policies: torch.Tensor, thetas: torch.Tensor, spec: GameSpec, measure: str = "J", *,
+                cache_dir=None, progress: Progress | None = None, threads: int | None = None) -> torch.Tensor:
+    """``table[k, p]``: J or G (``measure``) at type ``thetas[k]`` of the deterministic policy
+    ``policies[p]`` (P, S), (K, P) float64, cached.
 
-    Each type's MDP is built once and shared (a view) by all P policies evaluated at it.
+    G: all K types of one policy at once (:meth:`FactoredMDP.shared_policy_sums`: y's step is one
+    GEMM per x-cell). J: exact linear solves (block-banded), each type's MDP built once. Columns
+    run on ``threads`` workers (default: torch's thread count), see :func:`parallel_map`.
     """
-    if measure not in MEASURES:
-        raise ValueError(f"measure must be one of {MEASURES}; got {measure!r}")
-    thetas = check_theta(thetas).to(torch.float64).reshape(-1, 2)
+    _check_measure(measure)
+    thetas, policies = _types(thetas), policies.long().cpu()
     K, P = len(thetas), len(policies)
-    mdps = gathering_mdp(thetas, spec)
-    table = torch.empty(K, P, dtype=torch.float64, device=thetas.device)
-    types_per_batch = max(1, rows_per_batch // P)
-    for lo in range(0, K, types_per_batch):
-        idx = torch.arange(lo, min(K, lo + types_per_batch), device=thetas.device)
-        # rows (type, policy) in type-major order
-        mdp = mdps.select(idx.repeat_interleave(P))
-        pol = policies.repeat(len(idx), 1)
-        values = discounted_return(mdp, pol) if measure == "J" else episode_return(mdp, pol, spec.horizon)
-        table[idx] = values.reshape(len(idx), P)
-        if progress is not None:
-            progress(int(idx[-1]) + 1, K)
-    return table
+
+    def compute() -> torch.Tensor:
+        mdps = gathering_mdp(thetas, spec)
+        columns = parallel_map(lambda p: _column(mdps, policies[p], measure, spec), range(P), threads, progress)
+        return torch.stack(columns, 1) if P else torch.empty(K, 0, dtype=torch.float64)
+
+    return cached(f"{measure}_table", (spec.to_dict(), thetas, policies), compute, cache_dir,
+                  expect=((K, P), torch.float64))
+
+
+def optimal_values(thetas: torch.Tensor, spec: GameSpec, measure: str = "J", *, cache_dir=None,
+                   progress: Progress | None = None) -> torch.Tensor:
+    """``J_k(pi*_k)`` (V* at the start) or ``G_k(pi*_k)`` for every type, (K,) float64, cached."""
+    _check_measure(measure)
+    thetas = _types(thetas)
+    optimal = best_responses(thetas, spec, cache_dir=cache_dir, progress=progress)
+    if measure == "J":
+        return (gathering_mdp(thetas, spec).start * optimal.v).sum(-1)
+
+    def compute() -> torch.Tensor:
+        mdps = gathering_mdp(thetas, spec)
+        return mdps.episode_totals(policy_probs(optimal.policy, mdps.num_actions), spec.horizon)
+
+    return cached("G_optimal", (spec.to_dict(), thetas), compute, cache_dir, expect=((len(thetas),), torch.float64))
+
+
+def regret_table(policies: torch.Tensor, thetas: torch.Tensor, spec: GameSpec, measure: str = "J", *,
+                 cache_dir=None, progress: Progress | None = None) -> torch.Tensor:
+    """``regret[k, p] = V_k(pi*_k) - V_k(policies[p])`` with V = J or G, (K, P). J-regrets are >= 0
+    up to round-off; G-regrets can be slightly negative (pi* maximises J, not the 500-step G)."""
+    optimal = optimal_values(thetas, spec, measure, cache_dir=cache_dir)
+    return regrets(value_table(policies, thetas, spec, measure, cache_dir=cache_dir, progress=progress), optimal)
 
 
 def cached_value_table(policies: torch.Tensor, thetas: torch.Tensor, spec: GameSpec, measure: str = "G",
                        cache_dir=None) -> torch.Tensor:
-    """:func:`value_table` through the disk cache: the pool-vs-types tables of G are shared by the
-    exact evaluator and the posterior-aware policies of every run of a sweep."""
-    thetas = check_theta(thetas).to(torch.float64).reshape(-1, 2).cpu()
-    policies = policies.long().cpu()
-    return cached(f"{measure}_table", (spec.to_dict(), thetas, policies),
-                  lambda: value_table(policies, thetas, spec, measure), cache_dir)
+    """:func:`value_table` through the disk cache (the older name, kept for its callers)."""
+    return value_table(policies, thetas, spec, measure, cache_dir=cache_dir)
 
 
-def regret_table(values: torch.Tensor, optimal: torch.Tensor) -> torch.Tensor:
-    """``regret[k, p] = optimal[k] - values[k, p]`` (>= 0 up to round-off when ``optimal`` is the best response's)."""
+def regrets(values: torch.Tensor, optimal: torch.Tensor) -> torch.Tensor:
+    """``regret[k, p] = optimal[k] - values[k, p]``."""
     return optimal[:, None] - values
 
 
@@ -78,9 +130,204 @@ def pick_min(scores: torch.Tensor, tie_tol: float = TIE_TOL) -> int:
     return int(first_argmin(scores.reshape(-1), tie_tol))
 
 
+def _column(mdps: FactoredMDP, table: torch.Tensor, measure: str, spec: GameSpec, solve_rows: int = 64) -> torch.Tensor:
+    """J or G of one deterministic table (S,) at every MDP of ``mdps``, (B,)."""
+    if measure == "G" and mdps.is_stencil:
+        return mdps.shared_policy_sums(table[None], spec.horizon)[:, 0]
+    if measure == "G":
+        return mdps.episode_totals(policy_probs(table.expand(mdps.batch_size, -1), mdps.num_actions), spec.horizon)
+    out = []
+    for lo in range(0, mdps.batch_size, solve_rows):
+        sub = mdps.select(torch.arange(lo, min(lo + solve_rows, mdps.batch_size)))
+        pi = policy_probs(table.expand(sub.batch_size, -1), sub.num_actions)
+        out.append((sub.start * sub.solve(pi, sub.reward.to(torch.float64))).sum(-1))
+    return torch.cat(out)
+
+
+def _check_measure(measure: str) -> None:
+    if measure not in MEASURES:
+        raise ValueError(f"measure must be one of {MEASURES}; got {measure!r}")
+
+
+def _types(thetas: torch.Tensor) -> torch.Tensor:
+    return check_theta(thetas).to(torch.float64).reshape(-1, 2).cpu()
+
+
+def _report(progress: Progress | None, done: int, total: int) -> None:
+    if progress is not None:
+        progress(done, total)
+
+
+def parallel_map(fn: Callable, items, threads: int | None = None, progress: Progress | None = None) -> list:
+    """``[fn(i) for i in items]`` on ``threads`` Python threads (default: torch's thread count).
+
+    The work items are whole columns of small torch ops, which release the GIL; each worker runs
+    them with one torch thread (torch's intra-op threads would split every small op and spin),
+    restored afterwards. ``progress(done, total)`` is called from this thread, in order.
+    """
+    items = list(items)
+    threads = _threads(threads)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        if threads <= 1 or len(items) <= 1:
+            results = map(fn, items)
+            return [_reported(progress, i, len(items), r) for i, r in enumerate(results)]
+        with ThreadPoolExecutor(threads) as pool:
+            return [_reported(progress, i, len(items), r) for i, r in enumerate(pool.map(fn, items))]
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _reported(progress: Progress | None, i: int, total: int, result):
+    _report(progress, i + 1, total)
+    return result
+
+
+def _threads(threads: int | None) -> int:
+    return max(1, torch.get_num_threads() if threads is None else threads)
+
+
+# ---------------------------------------------------------------------- least-regret picks
+class RegretPick(NamedTuple):
+    """The chosen candidate and its exact J-regrets (its column is always evaluated in full)."""
+
+    index: int
+    worst: float  # max_k regret[k, index]
+    mean: float  # mean_k regret[k, index]
+    evaluated: float  # fraction of the (type, candidate) table solved exactly
+
+
+# Round-off of one J-regret is ~1e-12 (values up to ~100); a candidate is dropped only when its
+# lower bound clears the best score by the tie tolerance plus this much, so no candidate that
+# could tie with (or beat) the best is ever dropped.
+PRUNE_MARGIN = 1e-7
+TIGHT = 1e-10  # bounds this close are not refined further
+
+
+def regret_picks(policies: torch.Tensor, thetas: torch.Tensor, spec: GameSpec, *, criteria=CRITERIA,
+                 cache_dir=None, progress: Progress | None = None, gap_steps: tuple[int, ...] = (24, 96, 384),
+                 threads: int | None = None, optimal: BestResponse | None = None) -> dict[str, RegretPick]:
+    """For each criterion, ``argmin_p max_k regret[k, p]`` (``"minimax"``) or ``argmin_p mean_k
+    regret[k, p]`` (``"mean"``) over the J-regret table of ``policies`` (P, S) at ``thetas`` (K, 2),
+    with SPEC.md's tie rule, without solving the whole table (branch and bound).
+
+    Bounds: an exactly solved entry is its own bound; any other entry is bracketed by the first T
+    terms of the performance-difference series and MacQueen's bounds on its rest
+    (:func:`gap_bounds`), with T rising through ``gap_steps`` for the candidates still open. A
+    candidate is dropped once its lower-bound score exceeds the least upper-bound score by more
+    than the tie tolerance plus :data:`PRUNE_MARGIN`; the survivors' columns are solved exactly
+    and the tie rule is applied among them, which gives the full table's pick. ``optimal``: the
+    best responses of ``thetas`` where the caller has them already.
+    """
+    for c in criteria:
+        if c not in CRITERIA:
+            raise ValueError(f"criterion must be one of {CRITERIA}; got {c!r}")
+    thetas, policies = _types(thetas), policies.long().cpu()
+
+    def compute() -> torch.Tensor:
+        best = optimal if optimal is not None else best_responses(thetas, spec, cache_dir=cache_dir)
+        picks = _branch_and_bound(policies, thetas, spec, best, tuple(criteria), progress, gap_steps, threads)
+        return torch.tensor([[p.index, p.worst, p.mean, p.evaluated] for p in picks.values()], dtype=torch.float64)
+
+    rows = cached("regret_picks", (spec.to_dict(), thetas, policies, tuple(criteria)), compute, cache_dir,
+                  expect=((len(criteria), 4), torch.float64))
+    return {c: RegretPick(int(r[0]), float(r[1]), float(r[2]), float(r[3])) for c, r in zip(criteria, rows)}
+
+
+def gap_bounds(mdps: FactoredMDP, table: torch.Tensor, optimal: BestResponse, steps: int
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Lower and upper bounds (B,), (B,) on the J-regret ``J(pi*) - J(pi)`` of one table (S,) at every MDP.
+
+    The performance-difference series ``regret = sum_t gamma^t E_{D_0, pi}[gap(s_t)]`` with
+    ``gap = V* - Q*(., pi(.)) >= 0``, summed for T steps; its rest lies in ``gamma / (1 - gamma)
+    [min delta, max delta]`` with ``delta = (gamma P_pi)^(T-1) gap`` the last term (MacQueen's bounds,
+    >= 0 since gap is). As the joint chain mixes, delta flattens and the bounds close.
+    """
+    gap = (optimal.v - optimal.q.gather(-1, table.expand(mdps.batch_size, -1)[..., None])[..., 0]).clamp_min(0.0)
+    partial, lo, hi = mdps.shared_policy_sums(table[None], steps, discount=mdps.gamma, reward=lambda p: gap,
+                                              with_bounds=True)
+    return (partial + lo.clamp_min(0.0))[:, 0], (partial + hi)[:, 0]
+
+
+def _branch_and_bound(policies, thetas, spec, optimal, criteria, progress, gap_steps, threads) -> dict[str, RegretPick]:
+    K, P = len(thetas), len(policies)
+    mdps = gathering_mdp(thetas, spec)
+    j_star = (mdps.start * optimal.v).sum(-1)  # (K,)
+    exact = torch.full((K, P), math.nan, dtype=torch.float64)  # NaN: not solved yet
+    lower = torch.zeros(K, P, dtype=torch.float64)  # bounds of every entry, exact where solved
+    upper = torch.full((K, P), math.inf, dtype=torch.float64)
+    level = torch.zeros(P, dtype=torch.long)  # how far each column's bounds have been refined
+    solved = 0
+
+    def scores(criterion: str, table: torch.Tensor) -> torch.Tensor:
+        return table.amax(0) if criterion == "minimax" else table.mean(0)
+
+    alive = {c: torch.ones(P, dtype=torch.bool) for c in criteria}
+    while True:
+        complete = ~torch.isnan(exact).any(0)
+        for c in criteria:
+            best = float(scores(c, upper).min())  # some candidate scores at most this
+            alive[c] &= scores(c, lower) <= best + TIE_TOL + PRUNE_MARGIN
+        open_ = torch.stack([alive[c] & ~complete for c in criteria]).any(0)
+        _report(progress, P - int(open_.sum()), P)
+        if not open_.any():
+            break
+        refine = open_ & (level < len(gap_steps))
+        log.debug("regret picks: %d open (%s alive)", int(open_.sum()), {c: int(alive[c].sum()) for c in criteria})
+        if int(refine.sum()) > 2:
+            # tighten the bounds of every open candidate by one level (cheap: no linear solve)
+            todo = refine.nonzero()[:, 0].tolist()
+            # only the entries whose bounds are still apart: most close within a few dozen steps
+            rows = [((upper[:, p] - lower[:, p]) > TIGHT).nonzero()[:, 0] for p in todo]
+
+            def bounds(i: int) -> tuple[torch.Tensor, torch.Tensor]:
+                p, r = todo[i], rows[i]
+                return gap_bounds(mdps.select(r), policies[p], _rows(optimal, r), gap_steps[int(level[p])])
+
+            for i, (lo, hi) in enumerate(parallel_map(bounds, range(len(todo)), threads)):
+                p, r = todo[i], rows[i]
+                lower[r, p], upper[r, p] = torch.maximum(lower[r, p], lo), torch.minimum(upper[r, p], hi)
+                level[p] += 1
+            continue
+        # few open candidates, or bounds as tight as they get: solve the most promising one exactly
+        c = next(c for c in criteria if (alive[c] & ~complete).any())
+        members = (alive[c] & ~complete).nonzero()[:, 0]
+        p = int(members[scores(c, lower[:, members]).argmin()])
+        exact[:, p] = j_star - torch.cat(parallel_map(lambda rows: _column(mdps.select(rows), policies[p], "J", spec),
+                                                      torch.arange(K).chunk(max(1, threads or torch.get_num_threads())),
+                                                      threads))
+        lower[:, p] = upper[:, p] = exact[:, p]
+        solved += K
+
+    picks = {}
+    for c in criteria:
+        members = alive[c].nonzero()[:, 0]  # all complete, and every candidate that can tie the best is here
+        index = int(members[pick_min(scores(c, exact[:, members]))])
+        picks[c] = RegretPick(index, float(exact[:, index].max()), float(exact[:, index].mean()), solved / (K * P))
+    log.info("regret picks %s: %.1f%% of the %d x %d J table solved exactly", {c: p.index for c, p in picks.items()},
+             100 * solved / (K * P), K, P)
+    return picks
+
+
+def _rows(br: BestResponse, rows: torch.Tensor) -> BestResponse:
+    return BestResponse(br.policy[rows], br.q[rows], br.v[rows], br.iterations)
+
+
 # ---------------------------------------------------------------------- cache
 def default_cache_dir() -> Path:
     return Path(os.environ.get("RP_TORCHRL_CACHE", Path.home() / ".cache" / "rp_torchrl"))
+
+
+@functools.lru_cache(maxsize=1)
+def code_version() -> str:
+    """sha256 of the sources of ``rp_torchrl/game/`` (every table depends on them): part of every
+    cache key, so an entry computed by other code is never served."""
+    h = hashlib.sha256()
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()[:16]
 
 
 def _digest(*parts) -> str:
@@ -95,31 +342,150 @@ def _digest(*parts) -> str:
     return h.hexdigest()[:20]
 
 
-def cached(name: str, key: tuple, compute: Callable[[], object], cache_dir: str | Path | None = None):
-    """``compute()`` once per ``key``, stored under ``cache_dir/name-<digest>.pt``; None disables the cache.
+def _tensors(value) -> Iterator[tuple[str, torch.Tensor]]:
+    """The tensors of an entry value (a tensor, or a dict / tuple of tensors) in a fixed order."""
+    if isinstance(value, torch.Tensor):
+        yield "", value
+    elif isinstance(value, dict):
+        for k in sorted(value):
+            yield from ((f"{k}.{n}", t) for n, t in _tensors(value[k]))
+    elif isinstance(value, (tuple, list)):
+        for i, v in enumerate(value):
+            yield from ((f"{i}.{n}", t) for n, t in _tensors(v))
+    else:
+        raise TypeError(f"cache entries hold tensors or dicts / tuples of tensors; got {type(value).__name__}")
 
-    The file is written to a temporary name and renamed, so parallel jobs of a sweep never
-    read a half-written table, and a lock file makes them compute it once.
+
+def checksum(value) -> str:
+    """sha256 over the names, dtypes, shapes and bytes of an entry's tensors."""
+    h = hashlib.sha256()
+    for name, t in _tensors(value):
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def _matches(value, expect) -> bool:
+    """``expect``: (shape, dtype) for a tensor, or a dict of those for a dict of tensors."""
+    if expect is None:
+        return True
+    if isinstance(expect, dict):
+        return (isinstance(value, dict) and set(value) == set(expect)
+                and all(_matches(value[k], e) for k, e in expect.items()))
+    shape, dtype = expect
+    return isinstance(value, torch.Tensor) and tuple(value.shape) == tuple(shape) and value.dtype == dtype
+
+
+def _load(path: Path, digest: str, expect) -> tuple[bool, object]:
+    """(True, value) for a sound entry; (False, None) after a warning naming the path otherwise."""
+    try:
+        entry = torch.load(path, weights_only=True, map_location="cpu")  # weights_only: no pickle code runs
+    except Exception as err:  # truncated, corrupt, or a pickle that would execute code
+        log.warning("cache entry %s is unreadable (%s: %s); recomputing it", path, type(err).__name__, err)
+        return False, None
+    problem = None
+    if not isinstance(entry, dict) or entry.get("format") != CACHE_FORMAT or "value" not in entry:
+        problem = "not an entry of this cache's format"
+    elif entry.get("key") != digest:
+        problem = "stored under another key"
+    else:
+        try:
+            if entry.get("sha256") != checksum(entry["value"]):
+                problem = "checksum mismatch"
+            elif not _matches(entry["value"], expect):
+                problem = "unexpected shapes or dtypes"
+        except TypeError as err:
+            problem = str(err)
+    if problem:
+        log.warning("cache entry %s refused (%s); recomputing it", path, problem)
+        return False, None
+    return True, entry["value"]
+
+
+def _write_atomic(path: Path, obj) -> None:
+    """Write to a temporary file in the same folder, flush and fsync it, then rename over ``path``."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    try:  # make the rename itself durable
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:
+        pass
+
+
+@contextmanager
+def _locked(lock_path: Path):
+    """An exclusive fcntl lock on ``lock_path``, removed when released.
+
+    The holder unlinks the lock file before releasing it; a waiter that then wakes on the unlinked
+    file sees that the path no longer names it and retries on a fresh one, so the lock is never
+    held twice and no stale lock file is left behind.
+    """
+    while True:
+        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        try:
+            if os.fstat(fd).st_ino == os.stat(lock_path).st_ino:
+                break
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+    try:
+        yield
+    finally:
+        try:
+            os.unlink(lock_path)
+        except FileNotFoundError:
+            pass
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+
+
+def entry_path(name: str, key: tuple, cache_dir: str | Path) -> Path:
+    """Where :func:`cached` keeps the entry ``name`` for ``key``."""
+    return Path(cache_dir) / f"{name}-{_digest(name, code_version(), *key)}.pt"
+
+
+def cached(name: str, key: tuple, compute: Callable[[], object], cache_dir: str | Path | None = None, *,
+           expect=None):
+    """``compute()`` once per (``name``, ``key``, :func:`code_version`), stored under
+    ``cache_dir/name-<digest>.pt``; None disables the cache.
+
+    ``compute`` returns a tensor or a dict / tuple of tensors; ``expect`` (optional) is its
+    ``(shape, dtype)`` (or a dict of them), checked on every load. An entry that cannot be read,
+    is not this cache's format, was stored under another key, fails its checksum or ``expect``
+    is reported (``logging.warning``, with its path) and recomputed. One computation per entry
+    even when the jobs of a parallel sweep ask at once (a lock file, removed after use).
     """
     if cache_dir is None:
         return compute()
-    path = Path(cache_dir) / f"{name}-{_digest(name, *key)}.pt"
+    path = entry_path(name, key, cache_dir)
+    digest = path.stem.rsplit("-", 1)[1]
     if path.exists():
-        log.debug("cache hit %s", path)
-        return torch.load(path, weights_only=False)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # One computation per entry even when the jobs of a parallel sweep ask at once: the first
-    # takes the lock and computes, the others wait and then read its file.
-    with open(path.with_suffix(".lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        try:
-            if path.exists():
-                return torch.load(path, weights_only=False)
-            log.info("computing %s (cached in %s)", name, path.parent)
-            value = compute()
-            tmp = path.with_suffix(f".tmp{os.getpid()}")
-            torch.save(value, tmp)
-            os.replace(tmp, path)
+        ok, value = _load(path, digest, expect)
+        if ok:
+            log.debug("cache hit %s", path)
             return value
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with _locked(path.with_name(path.name + ".lock")):
+        if path.exists():  # another job may have written it while this one waited
+            ok, value = _load(path, digest, expect)
+            if ok:
+                return value
+        log.info("computing %s (cached in %s)", name, path.parent)
+        value = compute()
+        _write_atomic(path, {"format": CACHE_FORMAT, "name": name, "key": digest, "sha256": checksum(value),
+                             "value": value})
+        return value

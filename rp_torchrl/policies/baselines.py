@@ -15,11 +15,9 @@ from dataclasses import dataclass
 import torch
 
 from ..game.spec import GameSpec, check_theta, theta_grid
-from ..game.tables import best_responses, cached, pick_min, regret_table, value_table
+from ..game.tables import CRITERIA, best_responses, regret_picks, regret_table
 from .base import TypeConditionedPolicy
 from .pool import PoolPolicy
-
-CRITERIA = ("minimax", "mean")
 
 
 class BestResponsePolicy(TypeConditionedPolicy):
@@ -45,48 +43,39 @@ class BestResponsePolicy(TypeConditionedPolicy):
 
 @dataclass
 class FixedChoice:
-    """The outcome of choosing a fixed policy: which candidate and the regret table behind it."""
+    """The outcome of choosing a fixed policy: which candidate, and its exact J-regrets over the types."""
 
     index: int
     theta: torch.Tensor  # (2,) the candidate's type
     table: torch.Tensor  # (S,) its best response
-    regret: torch.Tensor  # (K, P) J-regret of every candidate at every type
     criterion: str
-
-    @property
-    def worst_regret(self) -> float:
-        return float(self.regret[:, self.index].max())
-
-    @property
-    def mean_regret(self) -> float:
-        return float(self.regret[:, self.index].mean())
+    worst_regret: float  # max over the types of its J-regret
+    mean_regret: float  # mean over the types of its J-regret
 
 
-def j_regret_table(candidates: torch.Tensor, types: torch.Tensor, spec: GameSpec, cache_dir=None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Best responses of the candidates and ``regret[k, p] = J_k(pi*_k) - J_k(pi*_p)`` over the types."""
-    cand = cached("best_responses", (spec.to_dict(), candidates), lambda: best_responses(candidates, spec).policy, cache_dir)
-
-    def compute():
-        optimal = best_responses(types, spec).v[:, spec.start_state]
-        return regret_table(value_table(cand, types, spec, "J"), optimal)
-
-    regret = cached("j_regret", (spec.to_dict(), candidates, types), compute, cache_dir)
-    return cand, regret
+def j_regret_table(candidates: torch.Tensor, types: torch.Tensor, spec: GameSpec, cache_dir=None,
+                   progress=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Best responses of the candidates and the full ``regret[k, p] = J_k(pi*_k) - J_k(pi*_p)`` over the types."""
+    cand = best_responses(candidates, spec, cache_dir=cache_dir).policy
+    return cand, regret_table(cand, types, spec, "J", cache_dir=cache_dir, progress=progress)
 
 
 def fixed_candidate(criterion: str, spec: GameSpec | None = None, candidate_step: float = 0.1, type_step: float = 0.1,
-                    cache_dir=None) -> FixedChoice:
+                    cache_dir=None, progress=None) -> FixedChoice:
     """FixedMM (``criterion="minimax"``: least worst-case regret) or FixedBest (``"mean"``: least
     mean regret), over the candidates Theta_candidate_step and the types Theta_type_step.
-    Scores within 1e-9 of the best tie and the lowest grid index wins (SPEC.md)."""
+    Scores within 1e-9 of the best tie and the lowest grid index wins (SPEC.md). The pick is that
+    of the full J-regret table, found by branch and bound (:func:`~rp_torchrl.game.tables.regret_picks`);
+    both criteria are picked, and cached, together."""
     if criterion not in CRITERIA:
         raise ValueError(f"criterion must be one of {CRITERIA}; got {criterion!r}")
     spec = spec if spec is not None else GameSpec()
     candidates, types = theta_grid(candidate_step, name="candidate_step"), theta_grid(type_step, name="type_step")
-    tables, regret = j_regret_table(candidates, types, spec, cache_dir)
-    scores = regret.amax(0) if criterion == "minimax" else regret.mean(0)
-    k = pick_min(scores)
-    return FixedChoice(k, candidates[k], tables[k], regret, criterion)
+    solved = best_responses(candidates, spec, cache_dir=cache_dir)
+    optimal = solved if torch.equal(candidates, types) else None  # the paper's case: one grid, solved once
+    pick = regret_picks(solved.policy, types, spec, criteria=CRITERIA, cache_dir=cache_dir, progress=progress,
+                        optimal=optimal)[criterion]
+    return FixedChoice(pick.index, candidates[pick.index], solved.policy[pick.index], criterion, pick.worst, pick.mean)
 
 
 def fixed_policy(criterion: str, spec: GameSpec | None = None, candidate_step: float = 0.1, type_step: float = 0.1,

@@ -32,7 +32,7 @@ from tensordict import TensorDictBase
 from ..game.mdp import gathering_mdp
 from ..game.solvers import TIE_TOL, episode_return, first_argmin
 from ..game.spec import GameSpec, check_theta, grid_points_per_side, theta_grid
-from ..game.tables import best_responses, cached, cached_value_table, regret_table
+from ..game.tables import best_responses, regret_table
 from .base import TypeConditionedPolicy
 from .pool import nearest_grid_index
 
@@ -135,21 +135,15 @@ def credible_worst_regret(posterior: torch.Tensor, regret: torch.Tensor, level: 
     return out
 
 
-def g_regret_table(grid: torch.Tensor, candidates: torch.Tensor, spec: GameSpec, cache_dir=None) -> torch.Tensor:
+def g_regret_table(grid: torch.Tensor, candidates: torch.Tensor, spec: GameSpec, cache_dir=None,
+                   progress=None) -> torch.Tensor:
     """``regret[k, j] = G_{theta_k}(pi*_{theta_k}) - G_{theta_k}(candidates[j])``, (K, P), exact.
 
     ``grid`` (K, 2) are the posterior's types, ``candidates`` (P, S) deterministic tables. Cached
     on disk keyed by (spec, grid, candidates), so every run of a sweep reuses it. G-regrets can be
     slightly negative: pi* maximises the discounted J, not the 500-step total G."""
     grid = check_theta(grid).to(torch.float64).reshape(-1, 2).cpu()
-    candidates = candidates.long().cpu()
-
-    def compute() -> torch.Tensor:
-        optimal_tables = cached("best_responses", (spec.to_dict(), grid), lambda: best_responses(grid, spec).policy, cache_dir)
-        optimal = episode_return(gathering_mdp(grid, spec), optimal_tables, spec.horizon)
-        return regret_table(cached_value_table(candidates, grid, spec, "G", cache_dir), optimal)
-
-    return cached("g_regret", (spec.to_dict(), grid, candidates), compute, cache_dir)
+    return regret_table(candidates.long().cpu(), grid, spec, "G", cache_dir=cache_dir, progress=progress)
 
 
 # ---------------------------------------------------------------- the policy
@@ -225,7 +219,7 @@ class RiskPoolPolicy(TypeConditionedPolicy):
         if grid is None:
             grid = theta_grid(DEFAULT_GRID_STEP)
         points = theta_grid(eps)
-        tables = cached("best_responses", (spec.to_dict(), points), lambda: best_responses(points, spec).policy, cache_dir)
+        tables = best_responses(points, spec, cache_dir=cache_dir).policy
         regret = g_regret_table(grid, tables, spec, cache_dir)
         return cls(grid, points, tables, regret, spec, rule=rule, level=level, update=update, **keys)
 
