@@ -32,8 +32,8 @@ def test_observation_layout():
     # the next observation's cells are the next step's cells
     assert torch.equal(td["next", "x_cell"][:, :-1], x[:, 1:])
     # reward is R(s_t) of the state before the move
-    R = env._reward_table
-    assert torch.allclose(td["next", "reward"][..., 0].double(), R[torch.arange(16)[:, None], x, y], atol=1e-6)
+    R = env.reward_table
+    assert torch.allclose(td["next", "reward"][..., 0].double(), R[torch.arange(16)[:, None], x, y].double(), atol=1e-6)
 
 
 def test_truncation_after_the_horizon():
@@ -176,3 +176,27 @@ def test_env_on_cuda():
     check_env_specs(env)
     td = env.rollout(600, BestResponsePolicy(theta_key="theta"), break_when_any_done=False)
     assert td.device.type == "cuda" and td["next", "done"].sum() == 64
+
+
+def test_pool_policy_in_the_pipeline_picks_as_the_nearest_point_search():
+    """The pool's memoised pick (theta_t changes only between episodes) gives, at every step of a
+    pipeline over several episodes, exactly the actions of a fresh nearest-point search."""
+    from rp_torchrl.inference import MCEIRLInference
+    from rp_torchrl.policies import PoolPolicy
+    from rp_torchrl.policies.pool import nearest_grid_index
+
+    spec = GameSpec(horizon=15)
+    policy = PoolPolicy.from_grid(0.5, spec)
+    theta = theta_grid(0.5)[torch.arange(32) % 25]  # fixed partners: the estimate carries over episodes
+    env = TransformedEnv(GatheringEnv(spec, batch_size=32, theta=theta, seed=0),
+                         ThetaTransform(MCEIRLInference(spec, eta=0.5)))
+    td = env.reset()
+    seen = set()
+    for _ in range(4 * spec.horizon):
+        td = policy(td)
+        theta_t = td["theta_t"]
+        seen.add(tuple(theta_t[0].tolist()))
+        expected = policy.tables[nearest_grid_index(theta_t, policy.points), td["x_cell"] * 25 + td["y_cell"]]
+        assert torch.equal(td["action"], expected)
+        _, td = env.step_and_maybe_reset(td)
+    assert len(seen) > 1  # the estimate did move between episodes

@@ -20,6 +20,11 @@ honours a state; rows not being reset keep theirs); or else drawn from ``theta_s
 every reset. Resets inside rollouts and collectors never read a ``theta`` (TorchRL strips the
 state there), so a sampler keeps drawing fresh types. Partial resets (``_reset`` mask)
 restart only the masked rows.
+
+Moves are drawn by :class:`~rp_torchrl.game.sampling.MoveTable` (Walker alias tables), the same
+primitive :class:`~rp_torchrl.game.sampling.PartnerSampler` uses for x: x's action and next cell
+together from one uniform, y's next cell from another; both uniforms come from one ``torch.rand``
+call on the env's generator, so a seed fixes every rollout.
 """
 
 from __future__ import annotations
@@ -29,13 +34,37 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from ..game.kernels import joint_reward, single_agent_kernel
+from ..game.kernels import joint_reward
+from ..game.sampling import kernel_move_table, partner_joint_law, partner_move_table
 from ..game.soft_bellman import soft_bellman_policy
 from ..game.spec import NUM_ACTIONS, GameSpec, check_theta
 from .samplers import ThetaSampler, UniformTheta
 
 
 class GatheringEnv(EnvBase):
+    """B instances of the gathering game in one batch (see the module docstring for the keys).
+
+    Both agents move through :class:`~rp_torchrl.game.sampling.MoveTable` alias tables: x by
+    :func:`~rp_torchrl.game.sampling.partner_move_table` rows (cell, type) over its joint
+    outcomes (action, next cell), the very primitive that
+    :class:`~rp_torchrl.game.sampling.PartnerSampler` steps; y by the kernel's table per
+    (action, cell). x's tables and y's rewards are kept once per distinct type in play (a bank
+    of B slots, refilled at resets that bring new types), so 4410 partners of 441 types gather
+    from 441 types' tables. A step draws both uniforms with one ``torch.rand`` call and is a
+    fixed chain of about 30 batched ops; the output TensorDict is built without re-validation.
+
+    State tensors (cells, types) are replaced, never written in place, so the returned
+    tensordicts may share them without copies: a later step cannot change an earlier output.
+
+    Examples:
+        >>> env = GatheringEnv(batch_size=4096, seed=0)
+        >>> td = env.reset()
+        >>> td["action"] = torch.randint(5, (4096,))
+        >>> td, td_next = env.step_and_maybe_reset(td)
+        >>> td["next", "observation"].shape
+        torch.Size([4096, 50])
+    """
+
     _supports_set_state = True  # a reset may set the partners' types through "theta"
 
     def __init__(self, spec: GameSpec | None = None, batch_size: int = 1, theta=None,
@@ -61,15 +90,31 @@ class GatheringEnv(EnvBase):
         self.theta_sampler = theta_sampler if theta_sampler is not None else UniformTheta()
 
         # Constant tables on the env's device.
-        P = single_agent_kernel(self.game, device=self.device)
-        self._kernel_cdf = P.cumsum(-1).to(torch.float64)  # (A, C, C), inverse-CDF sampling of moves
-        # Per-instance state.
+        self._y_moves = kernel_move_table(self.game, device=self.device)  # rows a * C + y, W outcomes
+        idx = torch.arange(C * C, device=self.device)
+        # one-hot observation of every joint state s = x * C + y: a step gathers B rows of it
+        self._obs_table = torch.zeros(C * C, 2 * C, dtype=dtype, device=self.device)
+        self._obs_table[idx, idx // C] = 1.0
+        self._obs_table[idx, C + idx % C] = 1.0
+        # Per-instance state (replaced, not written in place: see the class docstring).
         self._x = torch.full((B,), self.game.start_x, dtype=torch.long, device=self.device)
         self._y = torch.full((B,), self.game.start_y, dtype=torch.long, device=self.device)
+        self._s = self._x * C + self._y  # the joint state, for the reward and the observation
         self._t = torch.zeros(B, dtype=torch.long, device=self.device)
         self._theta = torch.zeros(B, 2, dtype=torch.float64, device=self.device)
-        self._policy_cdf = torch.zeros(B, C, NUM_ACTIONS, dtype=torch.float64, device=self.device)
-        self._reward_table = torch.zeros(B, C, C, dtype=torch.float64, device=self.device)
+        # Tables per type live in a bank of B slots, one per distinct type in play: instances of
+        # the same type share one (the protocol's 4410 partners are 441 types), so the tables a
+        # step gathers from stay small. They are cell-major (row = cell * B + slot): instances
+        # crowd into few cells, so their gathers hit nearby memory.
+        self._slot = torch.arange(B, device=self.device)  # (B,) each instance's slot
+        # x's moves: row x * B + slot, laws set when a reset assigns the types (x's offset is
+        # computed from its cell, so no "next" table)
+        self._x_moves = partner_move_table(None, self.game, num_types=B, with_next=False, device=self.device)
+        self._x_base = self._x_moves.row_offset(self._slot)  # (B,) offset of (cell 0, slot): x's = this + x * B * M
+        self._x_offset = self._x_base + self._x * (B * self._x_moves.width)
+        self._y_offset = self._y * self._y_moves.width  # y's offset in its table, without the action's part
+        # y's reward R(x, y) per slot, flat, state-major: entry s * B + slot
+        self._reward_flat = torch.zeros(C * C * B, dtype=dtype, device=self.device)
         self._has_theta = torch.zeros(B, dtype=torch.bool, device=self.device)
         self._make_specs()
         self.set_seed(seed)
@@ -110,37 +155,47 @@ class GatheringEnv(EnvBase):
         """The current true types (B, 2), float64."""
         return self._theta.clone()
 
-    def _assign_theta(self, rows: torch.Tensor, theta: torch.Tensor) -> None:
-        theta = theta.to(device=self.device, dtype=torch.float64)
-        self._theta[rows] = theta
-        self._policy_cdf[rows] = soft_bellman_policy(theta, self.game).policy.cumsum(-1)
-        self._reward_table[rows] = joint_reward(theta, self.game)
-        self._has_theta[rows] = True
-
-    def _observation(self, new_partner: torch.Tensor, x_action: torch.Tensor) -> TensorDict:
+    @property
+    def reward_table(self) -> torch.Tensor:
+        """y's reward ``R(x, y)`` of each instance, (B, C, C), in the observation dtype."""
         C = self.game.num_cells
-        obs = torch.zeros(self.batch_size[0], 2 * C, dtype=self.obs_dtype, device=self.device)
-        obs.scatter_(1, self._x[:, None], 1.0)
-        obs.scatter_(1, C + self._y[:, None], 1.0)
-        return TensorDict(
-            observation=obs,
-            x_cell=self._x.clone(),
-            y_cell=self._y.clone(),
-            x_action=x_action,
-            theta=self._theta.clone(),
-            new_partner=new_partner[:, None],
-            batch_size=self.batch_size,
-            device=self.device,
-        )
+        return self._reward_flat.view(C, C, -1)[:, :, self._slot].permute(2, 0, 1)
 
-    @staticmethod
-    def _sample(cdf_rows: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """Inverse-CDF sampling: index of the first cdf entry >= u, per row."""
-        return (cdf_rows < u[:, None]).sum(-1).clamp_max(cdf_rows.shape[-1] - 1)
+    def _assign_theta(self, rows: torch.Tensor, theta: torch.Tensor) -> None:
+        """Instances ``rows`` (bool mask (B,)) get the types ``theta`` (n, 2): x's soft-Bellman
+        policy, its move tables and y's reward table, each computed once per distinct type and
+        stored in a slot that no other instance uses."""
+        theta = theta.to(device=self.device, dtype=torch.float64)
+        index = rows.nonzero()[:, 0]  # (n,)
+        distinct, which = torch.unique(theta, dim=0, return_inverse=True)  # (n', 2), (n,)
+        B, C, n = self.batch_size[0], self.game.num_cells, len(distinct)
+        # free slots: those no instance keeps (n' <= n of them at least, the rows' own included)
+        in_use = torch.zeros(B, dtype=torch.bool, device=self.device)
+        in_use[self._slot[~rows]] = True
+        slots = (~in_use).nonzero()[:n, 0]  # (n',), lowest first: a compact bank
+        policy = soft_bellman_policy(distinct, self.game).policy  # (n', C, A)
+        cells = torch.arange(C, device=self.device)[:, None]
+        self._x_moves.set_laws((cells * B + slots).reshape(-1), partner_joint_law(policy, self.game))
+        reward = joint_reward(distinct, self.game).to(self.obs_dtype).reshape(n, C * C)  # (n', C * C)
+        self._reward_flat.view(C * C, B)[:, slots] = reward.T
+        # new tensors, not in-place writes: outputs share the old ones
+        self._slot = self._slot.index_put((index,), slots[which])
+        self._x_base = self._x_moves.row_offset(self._slot)
+        self._theta = self._theta.index_put((index,), theta)
+        self._has_theta[index] = True
+
+    def _output(self, x_action: torch.Tensor, new_partner: torch.Tensor, **extra: torch.Tensor) -> TensorDict:
+        """The observation keys of the current state (and ``extra``), in a fresh TensorDict."""
+        # every value already has its spec's shape, dtype and device: skip TensorDict's checks
+        return TensorDict._new_unsafe(
+            dict(observation=self._obs_table.index_select(0, self._s), x_cell=self._x, y_cell=self._y,
+                 x_action=x_action, theta=self._theta, new_partner=new_partner, **extra),
+            batch_size=self.batch_size, device=self.device)
 
     # ------------------------------------------------------------- EnvBase
-    def _reset(self, tensordict: TensorDictBase | None = None, set_state: bool | None = None, **kwargs) -> TensorDictBase:
-        B = self.batch_size[0]
+    def _reset(self, tensordict: TensorDictBase | None = None, set_state: bool | None = None,
+               **kwargs) -> TensorDictBase:
+        B, C = self.batch_size[0], self.game.num_cells
         mask = None if tensordict is None else tensordict.get("_reset", None)
         rows = torch.ones(B, dtype=torch.bool, device=self.device) if mask is None else mask.reshape(B).to(self.device)
         given = None if tensordict is None or set_state is False else tensordict.get("theta", None)
@@ -159,35 +214,52 @@ class GatheringEnv(EnvBase):
             if n:
                 self._assign_theta(rows, self.theta_sampler(n, self._rng, self.device))
                 new_partner = rows.clone()
-        self._x[rows] = self.game.start_x
-        self._y[rows] = self.game.start_y
-        self._t[rows] = 0
+        # new state tensors (torch.where), so earlier outputs that share the old ones keep their values
+        self._x = torch.where(rows, self.game.start_x, self._x)
+        self._y = torch.where(rows, self.game.start_y, self._y)
+        self._s = self._x * C + self._y
+        self._x_offset = self._x_base + self._x * (B * self._x_moves.width)
+        self._y_offset = self._y * self._y_moves.width
+        self._t.masked_fill_(rows, 0)  # internal only: never part of an output
         x_action = torch.full((B,), -1, dtype=torch.long, device=self.device)
-        out = self._observation(new_partner, x_action)
+        out = self._output(x_action, new_partner[:, None])
         out.update(self.full_done_spec.zero())
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action").reshape(-1).to(self.device)
+        action = tensordict.get("action").reshape(-1).to(self.device)  # (B,)
         if action.dtype.is_floating_point or action.dtype == torch.bool:
             raise ValueError(f"action must hold integer action ids in 0..{NUM_ACTIONS - 1}; got dtype {action.dtype}")
-        if ((action < 0) | (action >= NUM_ACTIONS)).any():
-            raise ValueError(f"action must be in 0..{NUM_ACTIONS - 1}; got {action[(action < 0) | (action >= NUM_ACTIONS)][:5].tolist()}")
-        B = self.batch_size[0]
-        rows = torch.arange(B, device=self.device)
-        reward = self._reward_table[rows, self._x, self._y]  # R(s_t): the state before the move
-        u = torch.rand(B, 3, generator=self._rng, dtype=torch.float64, device=self.device)
-        x_action = self._sample(self._policy_cdf[rows, self._x], u[:, 0])
-        self._x = self._sample(self._kernel_cdf[x_action, self._x], u[:, 1])
-        self._y = self._sample(self._kernel_cdf[action, self._y], u[:, 2])
+        if self.device.type != "cpu":  # there an out-of-range gather is a device-side assert: check first
+            low, high = torch.aminmax(action)
+            if int(low) < 0 or int(high) >= NUM_ACTIONS:
+                self._refuse(action)
+        B, C = self.batch_size[0], self.game.num_cells
+        x_moves, y_moves = self._x_moves, self._y_moves
+        u = torch.rand(2, B, generator=self._rng, dtype=torch.float64, device=self.device)  # x's draw, y's draw
+        # y first, before any state changes: on the CPU its table lookup is also the range check
+        # of the actions (an action outside 0..A-1 puts the row offset outside y's table)
+        try:
+            pick = y_moves.draw(torch.add(self._y_offset, action, alpha=C * y_moves.width), u[1])  # row a * C + y
+        except IndexError:
+            self._refuse(action)
+        y, self._y_offset = y_moves.lookup("cell", pick, torch.long), y_moves.lookup("next", pick)
+        reward = self._reward_flat.index_select(0, torch.add(self._slot, self._s, alpha=B))  # R(s_t): before the move
+        pick = x_moves.draw(self._x_offset, u[0])  # x's (action, next cell) from one uniform
+        x_action = x_moves.lookup("label", pick).long()  # uint8 tables: an eighth of the bytes to gather
+        self._x, self._y = x_moves.lookup("cell", pick).long(), y
+        self._x_offset = torch.add(self._x_base, self._x, alpha=B * x_moves.width)
+        self._s = self._x * C + self._y
         self._t += 1
-        truncated = (self._t >= self.game.horizon)[:, None]
-        out = self._observation(torch.zeros(B, dtype=torch.bool, device=self.device), x_action)
-        out.set("reward", reward.to(self.obs_dtype)[:, None])
-        out.set("done", truncated.clone())
-        out.set("terminated", torch.zeros_like(truncated))
-        out.set("truncated", truncated)
-        return out
+        truncated = (self._t >= self.game.horizon)[:, None]  # (B, 1)
+        return self._output(x_action, torch.zeros(B, 1, dtype=torch.bool, device=self.device),
+                            reward=reward[:, None], done=truncated.clone(), terminated=torch.zeros_like(truncated),
+                            truncated=truncated)
+
+    @staticmethod
+    def _refuse(action: torch.Tensor) -> None:
+        bad = action[(action < 0) | (action >= NUM_ACTIONS)]
+        raise ValueError(f"action must be in 0..{NUM_ACTIONS - 1}; got {bad[:5].tolist()}")
 
     def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
         """Uniformly random actions of y, drawn from the env's own generator (so that a seeded

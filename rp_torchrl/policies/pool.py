@@ -6,7 +6,7 @@ import torch
 
 from ..game.solvers import first_argmin
 from ..game.spec import GameSpec, check_theta, grid_points_per_side, theta_grid
-from ..game.tables import best_responses, cached
+from ..game.tables import best_responses
 from .base import TypeConditionedPolicy
 
 
@@ -37,7 +37,7 @@ class PoolPolicy(TypeConditionedPolicy):
         spec = spec if spec is not None else GameSpec()
         grid_points_per_side(eps, "eps")  # clear error for an eps the grid cannot use
         points = theta_grid(eps)
-        tables = cached("best_responses", (spec.to_dict(), points), lambda: best_responses(points, spec).policy, cache_dir)
+        tables = best_responses(points, spec, cache_dir=cache_dir).policy
         return cls(points, tables, spec, **keys)
 
     @property
@@ -48,11 +48,27 @@ class PoolPolicy(TypeConditionedPolicy):
         return self.pick(inferred.get(self.theta_key))
 
     def pick(self, theta: torch.Tensor) -> torch.Tensor:
-        """Index of the pool policy used for each type (N,)."""
-        return nearest_grid_index(theta.to(self.points.device), self.points)
+        """Index of the pool policy used for each type (N,).
+
+        In a rollout theta_t changes only between episodes, while the policy is asked at every
+        step: the last batch of types and its picks are kept, and the same batch again (equal
+        values) is answered from them, the very indices the nearest-point search gives.
+        """
+        theta = theta.to(self.points.device)
+        memo = self.__dict__.get("_pick_memo")
+        # the pool itself is part of the key: a new or rewritten points buffer starts afresh
+        pool = (self.points, self.points._version)
+        same = memo is not None and memo[2][0] is pool[0] and memo[2][1] == pool[1]
+        if same and memo[0].shape == theta.shape and memo[0].dtype == theta.dtype and torch.equal(memo[0], theta):
+            return memo[1]
+        index = nearest_grid_index(theta, self.points)
+        # the key is a copy (the caller may reuse its tensor); the picks are not handed out for writing
+        self.__dict__["_pick_memo"] = (theta.clone(), index, pool)
+        return index
 
     def action_table(self, theta):
         return self.tables[self.pick(theta)]
 
     def actions(self, state, theta):
-        return self.tables[self.pick(theta), state]
+        # one flat gather: row pick * S + state of the (K, S) tables
+        return self.tables.reshape(-1).take(self.pick(theta) * self.tables.shape[1] + state)
