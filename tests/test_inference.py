@@ -17,7 +17,12 @@ from rp_torchrl.envs import GatheringEnv, ThetaTransform
 from rp_torchrl.game import GameSpec, cell_features, single_agent_kernel, soft_bellman_policy, theta_grid
 from rp_torchrl.game.sampling import PartnerSampler, alias_table, sample_partner_episode
 from rp_torchrl.inference import BayesInference, MCEIRLInference, TypeInference
+from rp_torchrl.game.kernels import partner_reward
+from rp_torchrl.game.soft_bellman import (expected_feature_counts, expected_feature_counts_banded, solve_banded_,
+                                          solve_soft_bellman, solve_soft_bellman_banded)
 from rp_torchrl.inference.evaluation import inference_error, partner_policy_distance, simulate_inference
+from rp_torchrl.inference.reference import reference_pass
+from rp_torchrl.inference.run import given_episodes, inference_pass
 
 SPEC = GameSpec()
 GAMMA, HORIZON, C = SPEC.gamma, SPEC.horizon, SPEC.num_cells
@@ -186,6 +191,118 @@ def test_mce_clips_to_theta_and_step_path_equals_vectorised_path():
         state = TypeInference.observe_episode(module, state, cells[:, e], actions[:, e])
         state = module.end_episode(state, everyone)
     torch.testing.assert_close(module.estimate(state), est[:, -1], rtol=0, atol=1e-12)
+
+
+# ----------------------------------------------------------------------------- fast solvers vs the dense reference
+def test_banded_solve_equals_dense_solve():
+    P_pi = torch.einsum("nca,acd->ncd", x_policy(theta_grid(0.5)), single_agent_kernel(SPEC))
+    A = torch.eye(C, dtype=torch.float64) - GAMMA * P_pi  # (N, C, C)
+    B = torch.randn(len(A), C, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    X = solve_banded_(A.permute(1, 2, 0).contiguous(), B.permute(1, 2, 0).contiguous(), SPEC.size)
+    torch.testing.assert_close(X.permute(2, 0, 1), torch.linalg.solve(A, B), rtol=0, atol=1e-12)
+
+
+def test_banded_soft_bellman_and_feature_counts_equal_the_reference():
+    """Cold and warm-started, both solvers to tol=1e-11 (the reference's round-off floor is ~3e-12):
+    policies, values and mu agree to ~1e-11, and W = (I - K)^{-1} phi is dV/dtheta (central
+    differences, h = 1e-4, on R = phi theta directly: theta + h may leave Theta)."""
+    P, phi = single_agent_kernel(SPEC), cell_features(SPEC)
+    thetas = torch.cat([theta_grid(0.25), types([1.0, -1.0], [-1.0, 1.0], [0.3, -0.2])])
+    reward = partner_reward(thetas, SPEC)
+    cold_ref = solve_soft_bellman(reward, P, GAMMA, SPEC.tau, tol=1e-11)
+    moved = partner_reward((thetas + 0.05).clamp(-1, 1), SPEC)
+    for fast, ref in ((solve_soft_bellman_banded(reward, P, GAMMA, SPEC.tau, tol=1e-11), cold_ref),
+                      (solve_soft_bellman_banded(moved, P, GAMMA, SPEC.tau, tol=1e-11, v0=cold_ref.v),
+                       solve_soft_bellman(moved, P, GAMMA, SPEC.tau, tol=1e-11, v0=cold_ref.v))):
+        torch.testing.assert_close(fast.policy, ref.policy, rtol=0, atol=1e-10)  # measured: <= 7.5e-12
+        torch.testing.assert_close(fast.v, ref.v, rtol=1e-11, atol=1e-10)
+        mu_ref = expected_feature_counts(ref.policy, P, phi, SPEC.start_x, GAMMA, HORIZON)
+        mu, W = expected_feature_counts_banded(fast.policy, P, phi, start=SPEC.start_x, gamma=GAMMA, horizon=HORIZON)
+        torch.testing.assert_close(mu, mu_ref, rtol=1e-10, atol=1e-12)
+        # the same policy in both: only the linear algebra differs
+        mu_same, _ = expected_feature_counts_banded(ref.policy, P, phi, start=SPEC.start_x, gamma=GAMMA,
+                                                    horizon=HORIZON)
+        torch.testing.assert_close(mu_same, mu_ref, rtol=1e-12, atol=1e-12)
+    _, W = expected_feature_counts_banded(cold_ref.policy, P, phi, start=SPEC.start_x, gamma=GAMMA, horizon=HORIZON)
+    h = 1e-4
+    for f in range(2):
+        step = torch.zeros(2, dtype=torch.float64)
+        step[f] = h
+        up, down = (solve_soft_bellman((thetas + s) @ phi.T, P, GAMMA, SPEC.tau, tol=1e-11).v
+                    for s in (step, -step))
+        torch.testing.assert_close(W[..., f], (up - down) / (2 * h), rtol=0, atol=1e-4)  # measured: 1.2e-5, O(h^2)
+    # one row: the features are not overwritten by the in-place solve
+    expected_feature_counts_banded(cold_ref.policy[:1], P, phi, start=SPEC.start_x, gamma=GAMMA, horizon=HORIZON)
+    assert torch.equal(phi, cell_features(SPEC))
+
+
+# ----------------------------------------------------------------------------- the one inference pass
+def pass_modules() -> dict[str, TypeInference]:
+    return {"mce": MCEIRLInference(SPEC), "mce_fast": MCEIRLInference(SPEC, eta=0.01, init=(0.5, -0.5)),
+            "bayes": BayesInference(SPEC), "map": BayesInference(SPEC, emit="map"),
+            "coarse": BayesInference(SPEC, grid_step=0.25)}
+
+
+def test_one_pass_equals_the_reference_loop_on_the_same_episodes():
+    """Every module of the pass on one draw of episodes, fed in several blocks, against the
+    reference (the episode-by-episode updates with the dense solvers, as first written).
+    Measured: MCE-IRL within 2e-11 over 40 episodes, Bayes identical."""
+    theta = theta_grid(0.5).repeat_interleave(2, 0)  # includes (1, -1), (-1, 1) and the corners
+    cells, actions = sample_runs(theta, 40, seed=11)
+    modules = pass_modules()
+    ref = reference_pass(modules, cells, actions)
+    fast = inference_pass(modules, rows=len(theta), episodes=40, draw=given_episodes(cells, actions), per_draw=15)
+    for name in modules:
+        assert fast[name].shape == (len(theta), 41, 2)
+        torch.testing.assert_close(fast[name], ref[name], rtol=0, atol=1e-10, msg=name)
+    assert (fast["mce"][:, -1] - fast["mce"][:, 0]).abs().amax() > 0.01  # the estimates did move
+
+
+def test_one_pass_emits_before_each_episode_with_posteriors():
+    theta = types([0.2, -0.5], [-0.7, 0.9], [1.0, 1.0])
+    cells, actions = sample_runs(theta, 5, seed=12)
+    modules = pass_modules()
+    seen = []
+    out = inference_pass(modules, rows=3, episodes=5, draw=given_episodes(cells, actions), per_draw=2,
+                         on_episode=lambda e, inferred: seen.append((e, inferred)), with_posterior=True)
+    assert [e for e, _ in seen] == list(range(5))
+    bayes = modules["bayes"]
+    for e, inferred in seen:
+        for name in modules:
+            torch.testing.assert_close(inferred[name]["theta_t"], out[name][:, e], rtol=0, atol=0)
+        assert "theta_posterior" not in inferred["mce"].keys()
+        # the posterior emitted for episode e is the one after episodes 1..e-1, by the step-by-step path
+        state = bayes.init_state(3)
+        everyone = torch.ones(3, dtype=torch.bool)
+        for j in range(e):
+            state = bayes.end_episode(bayes.observe_episode(bayes.start_episode(state, everyone), cells[:, j],
+                                                            actions[:, j]), everyone)
+        torch.testing.assert_close(inferred["bayes"]["theta_posterior"], bayes.posterior(state), rtol=0, atol=1e-12)
+
+
+def test_protocol_simulation_and_infer_share_one_pass():
+    """The exact evaluator's pass, simulate_inference and infer give the same estimates for the same draw."""
+    from rp_torchrl.evaluation.protocol import _inference_pass
+    from rp_torchrl.inference.run import streamed_episodes
+
+    grid, runs, E, seed = theta_grid(1.0), 2, 6, 3
+    type_idx = torch.arange(len(grid)).repeat_interleave(runs)
+    module = MCEIRLInference(SPEC, eta=0.01)
+    keys = torch.arange(len(grid))
+    protocol = _inference_pass(module, SPEC, partner_policy=x_policy(grid), types=grid, type_keys=keys, runs=runs,
+                               episodes=E, seed=seed, sample_rows=54, store=True)  # 3 episodes a draw
+    # the protocol's draws are per-type streams: the same episodes, drawn at once, through infer
+    streamed = streamed_episodes(PartnerSampler(x_policy(grid), SPEC), type_idx, type_keys=keys, runs=runs, seed=seed)
+    cells, actions = (x.long() for x in streamed(0, E))
+    torch.testing.assert_close(module.infer(cells, actions)[:, :E], protocol, rtol=0, atol=0)
+    simulated = simulate_inference({"m": module}, grid[type_idx], E, SPEC, torch.Generator().manual_seed(seed),
+                                   rows_per_chunk=54)["m"]
+    g = torch.Generator().manual_seed(seed)
+    sampler = PartnerSampler(x_policy(grid), SPEC)
+    draws = [sampler.sample(type_idx.repeat_interleave(3), g) for _ in range(2)]
+    cells = torch.cat([c.view(len(type_idx), 3, -1) for c, _ in draws], 1)
+    actions = torch.cat([a.view(len(type_idx), 3, -1) for _, a in draws], 1)
+    torch.testing.assert_close(module.infer(cells, actions), simulated, rtol=0, atol=0)
 
 
 # ----------------------------------------------------------------------------- 1000 episodes on a subset

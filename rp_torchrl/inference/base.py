@@ -6,8 +6,9 @@ both paths that use it:
 
 * the :class:`~rp_torchrl.envs.ThetaTransform` on :class:`~rp_torchrl.envs.GatheringEnv`
   (state in the transform's buffers, fed step by step during ``env.rollout`` or a collector);
-* standalone, on batches of x trajectories (:meth:`TypeInference.infer`, or episode by episode
-  with :meth:`observe_episode` / :meth:`end_episode`), as the exact evaluator does.
+* standalone, on whole episodes of x: :func:`~rp_torchrl.inference.run.inference_pass`, the one
+  loop that the exact evaluator, :func:`~rp_torchrl.inference.evaluation.simulate_inference` and
+  :meth:`TypeInference.infer` share, feeds chunks of episodes to :meth:`run_episodes`.
 
 Life cycle of one batch element: ``new_partner`` (back to the prior, theta_1), then for every
 episode ``start_episode``, ``observe`` for each step t = 0..T-1 (x's cell x_t and the action
@@ -22,6 +23,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from ..game.spec import NUM_ACTIONS, GameSpec, check_theta
+from ..game.streams import stream_generators
 
 UPDATE_MODES = ("episode", "step")
 
@@ -32,10 +34,16 @@ def check_trajectories(x_cells: torch.Tensor, x_actions: torch.Tensor | None, nu
         raise ValueError(f"x_cells and x_actions must have the same shape; got {tuple(x_cells.shape)} and {tuple(x_actions.shape)}")
     if x_cells.dtype.is_floating_point or (x_actions is not None and x_actions.dtype.is_floating_point):
         raise ValueError("x_cells and x_actions must be integer tensors")
-    if x_cells.numel() and (x_cells.min() < 0 or x_cells.max() >= num_cells):
-        raise ValueError(f"x_cells must be cell indices in 0..{num_cells - 1}; got values in {x_cells.min().item()}..{x_cells.max().item()}")
-    if x_actions is not None and x_actions.numel() and (x_actions.min() < 0 or x_actions.max() >= NUM_ACTIONS):
-        raise ValueError(f"x_actions must be action ids in 0..{NUM_ACTIONS - 1}; got values in {x_actions.min().item()}..{x_actions.max().item()}")
+    if x_cells.numel():
+        low, high = torch.aminmax(x_cells)
+        if low < 0 or high >= num_cells:
+            raise ValueError(f"x_cells must be cell indices in 0..{num_cells - 1}; "
+                             f"got values in {low.item()}..{high.item()}")
+    if x_actions is not None and x_actions.numel():
+        low, high = torch.aminmax(x_actions)
+        if low < 0 or high >= NUM_ACTIONS:
+            raise ValueError(f"x_actions must be action ids in 0..{NUM_ACTIONS - 1}; "
+                             f"got values in {low.item()}..{high.item()}")
 
 
 class TypeInference(nn.Module):
@@ -56,9 +64,12 @@ class TypeInference(nn.Module):
         """A fresh state for ``batch_size`` partners, each at the prior."""
         raise NotImplementedError
 
-    def new_partner(self, state: TensorDict, mask: torch.Tensor, true_theta: torch.Tensor | None = None) -> TensorDict:
+    def new_partner(self, state: TensorDict, mask: torch.Tensor, true_theta: torch.Tensor | None = None,
+                    partner_keys: torch.Tensor | None = None) -> TensorDict:
         """Masked elements face a new partner: back to the prior. ``true_theta`` is offered for
-        the oracle; every other module ignores it."""
+        the oracle; ``partner_keys`` (N,) int64, where given, names each partner within its
+        protocol (type index in the grid * runs + run), for modules that draw something per partner
+        (:class:`RandomInference`): their draws then do not depend on the batch. Other modules ignore both."""
         fresh = self.init_state(state.batch_size[0], state.device)
         state[mask] = fresh[mask]
         return state
@@ -99,25 +110,51 @@ class TypeInference(nn.Module):
             state = self.observe(state, step, x_cells[:, t], x_actions[:, t])
         return state
 
+    def _check_chunk(self, state: TensorDict, x_cells: torch.Tensor, x_actions: torch.Tensor) -> None:
+        """Refuse a chunk of episodes that is not (N, n, T) for this state's N, or out of range."""
+        if x_cells.ndim != 3 or x_cells.shape[0] != state.batch_size[0]:
+            raise ValueError(f"x_cells must have shape (N, n, T) with N = {state.batch_size[0]}; "
+                             f"got {tuple(x_cells.shape)}")
+        check_trajectories(x_cells, x_actions, self.spec.num_cells)
+
+    def run_episodes(self, state: TensorDict, x_cells: torch.Tensor, x_actions: torch.Tensor, *,
+                     with_posterior: bool = False) -> tuple[TensorDict, torch.Tensor, torch.Tensor | None]:
+        """n whole episodes per row, in order (``x_cells``, ``x_actions``: (N, n, T)), each one framed
+        by ``start_episode`` / ``end_episode``: the new state, the estimate after each episode
+        (N, n, 2) and, if asked and the module has one, the posterior after each (N, n, posterior_size).
+
+        This default is exactly the step-by-step life cycle of the module docstring; modules
+        override it to batch the work over the chunk (the result must be the same).
+        """
+        self._check_chunk(state, x_cells, x_actions)
+        N, n, _ = x_cells.shape
+        everyone = torch.ones(N, dtype=torch.bool, device=x_cells.device)
+        thetas, posteriors = [], []
+        for j in range(n):
+            state = self.start_episode(state, everyone)
+            state = self.observe_episode(state, x_cells[:, j].long(), x_actions[:, j].long())
+            state = self.end_episode(state, everyone)
+            theta, posterior = self.estimate_and_posterior(state) if with_posterior else (self.estimate(state), None)
+            thetas.append(theta)
+            posteriors.append(posterior)
+        posterior = torch.stack(posteriors, 1) if with_posterior and self.posterior_size is not None else None
+        return state, torch.stack(thetas, 1), posterior
+
     @torch.no_grad()
     def infer(self, x_cells: torch.Tensor, x_actions: torch.Tensor, true_theta: torch.Tensor | None = None) -> torch.Tensor:
         """Standalone path: estimates before each of E episodes and after the last, (N, E + 1, 2).
 
         ``x_cells`` and ``x_actions`` are (N, E, T): x's cell at each step and the action it took.
+        A thin wrapper of :func:`~rp_torchrl.inference.run.inference_pass` on given episodes.
         """
+        from .run import given_episodes, inference_pass
+
         if x_cells.ndim != 3:
             raise ValueError(f"x_cells must have shape (N, E, T); got {tuple(x_cells.shape)}")
         check_trajectories(x_cells, x_actions, self.spec.num_cells)
         N, E, _ = x_cells.shape
-        everyone = torch.ones(N, dtype=torch.bool, device=x_cells.device)
-        state = self.new_partner(self.init_state(N, x_cells.device), everyone, true_theta)
-        out = [self.estimate(state)]
-        for e in range(E):
-            state = self.start_episode(state, everyone)
-            state = self.observe_episode(state, x_cells[:, e], x_actions[:, e])
-            state = self.end_episode(state, everyone)
-            out.append(self.estimate(state))
-        return torch.stack(out, 1)
+        return inference_pass({"m": self}, rows=N, episodes=E, draw=given_episodes(x_cells, x_actions), per_draw=E,
+                              true_theta=true_theta, device=x_cells.device)["m"]
 
 
 class OracleInference(TypeInference):
@@ -128,7 +165,7 @@ class OracleInference(TypeInference):
     def init_state(self, batch_size, device=None):
         return TensorDict(theta=torch.zeros(batch_size, 2, dtype=torch.float64, device=device), batch_size=[batch_size])
 
-    def new_partner(self, state, mask, true_theta=None):
+    def new_partner(self, state, mask, true_theta=None, partner_keys=None):
         if true_theta is None:
             raise ValueError("OracleInference needs the true theta of every new partner (true_theta=None was given)")
         state["theta"][mask] = check_theta(true_theta, "true_theta").to(state["theta"])[mask]
@@ -150,7 +187,7 @@ class FixedInference(TypeInference):
     def init_state(self, batch_size, device=None):
         return TensorDict(batch_size=[batch_size], device=device)
 
-    def new_partner(self, state, mask, true_theta=None):
+    def new_partner(self, state, mask, true_theta=None, partner_keys=None):
         return state
 
     def estimate(self, state):
@@ -171,15 +208,22 @@ class RandomInference(TypeInference):
         from ..envs.samplers import UniformTheta
 
         self.sampler = sampler if sampler is not None else UniformTheta()
-        self.generator = torch.Generator().manual_seed(int(seed))
+        self.seed = int(seed)
+        self.generator = torch.Generator().manual_seed(self.seed)
 
     def init_state(self, batch_size, device=None):
         return TensorDict(theta=torch.zeros(batch_size, 2, dtype=torch.float64, device=device), batch_size=[batch_size])
 
-    def new_partner(self, state, mask, true_theta=None):
+    def new_partner(self, state, mask, true_theta=None, partner_keys=None):
         n = int(mask.sum())
-        if n:
+        if not n:
+            return state
+        if partner_keys is None:  # one stream for the batch, in row order
             state["theta"][mask] = self.sampler(n, self.generator).to(state["theta"])
+        else:  # one stream per partner: the same draw whatever else shares the batch (eval.shard)
+            keys = partner_keys.reshape(-1)[mask.reshape(-1)].tolist()
+            drawn = [self.sampler(1, generator) for generator in stream_generators(self.seed, keys)]
+            state["theta"][mask] = torch.cat(drawn).to(state["theta"])
         return state
 
     def estimate(self, state):

@@ -12,7 +12,10 @@ the moves ``x_{t+1} ~ P[a_t, x_t, .]`` do not depend on it. The table
 episode is one matmul of its (cell, action) counts.
 
 ``update_every="episode"``: the estimate changes only in ``end_episode`` (counts of the episode,
-then one (N, C*A) @ (C*A, K) matmul); ``"step"``: it changes after every ``observe``.
+then one (N, C*A) @ (C*A, K) matmul); ``"step"``: it changes after every ``observe``. A chunk
+of n whole episodes (:meth:`BayesInference.run_episodes`) is one (N n, C*A) @ (C*A, K) GEMM of
+the per-episode counts, summed up in episode order (a cumulative sum: the log-likelihood after
+every episode), then one batched softmax and posterior mean.
 ``emit="mean"``: the posterior mean; ``"map"``: the grid point of highest posterior (ties, within
 ``MAP_TIE_TOL`` in log space: lowest grid index).
 """
@@ -96,7 +99,7 @@ class BayesInference(TypeInference):
 
     def _pair_index(self, x_cells: torch.Tensor, x_actions: torch.Tensor) -> torch.Tensor:
         """Row ``c * A + a`` of the log-likelihood table for each observed (cell, action)."""
-        return x_cells.long() * NUM_ACTIONS + x_actions.long()
+        return x_cells.to(torch.long, copy=True).mul_(NUM_ACTIONS).add_(x_actions)  # a copy: never the caller's cells
 
     def observe(self, state: TensorDict, t: torch.Tensor, x_cell: torch.Tensor, x_action: torch.Tensor,
                 mask: torch.Tensor | None = None) -> TensorDict:
@@ -136,6 +139,39 @@ class BayesInference(TypeInference):
     def end_episode(self, state: TensorDict, mask: torch.Tensor) -> TensorDict:
         self._apply_counts(state, mask)
         return state
+
+    def run_episodes(self, state: TensorDict, x_cells: torch.Tensor, x_actions: torch.Tensor, *,
+                     with_posterior: bool = False) -> tuple[TensorDict, torch.Tensor, torch.Tensor | None]:
+        """n whole episodes per row (N, n, T): ``log_lik_j = log_lik_0 + sum_{i<=j} counts_i @ table``.
+
+        The same sums as n calls of ``end_episode`` (the increments are added in episode order),
+        for either ``update_every``: at an episode's end both modes have taken in all its steps.
+        """
+        self._check_chunk(state, x_cells, x_actions)
+        N, n, T = x_cells.shape
+        log_lik = state["log_likelihood"]
+        table = self.log_likelihood_table.to(log_lik.device)
+        # counts of every (row, episode, cell, action): one bincount of flat indices, several times
+        # faster than a scatter_add of float ones (int32 indices where they fit)
+        CA = table.shape[0]
+        index_dtype = torch.int32 if N * n * CA < 2**31 else torch.long
+        offsets = torch.arange(N * n, dtype=index_dtype, device=log_lik.device).mul_(CA).view(N, n, 1)
+        flat = x_cells.to(device=log_lik.device, dtype=index_dtype, copy=True).mul_(NUM_ACTIONS)
+        flat.add_(x_actions.to(log_lik.device)).add_(offsets)  # row (n, j), column c * A + a
+        counts = torch.bincount(flat.reshape(-1), minlength=N * n * CA).view(N, n, CA).to(torch.float64)
+        running = counts @ table  # (N, n, K): each episode's log-likelihood, one GEMM ...
+        running[:, 0] += log_lik
+        for j in range(1, n):  # ... summed up in episode order: the log-likelihood after each episode
+            running[:, j] += running[:, j - 1]
+        state["log_likelihood"] = running[:, -1].clone()
+        state["counts"].zero_()
+        posterior = torch.softmax(running, dim=-1) if (with_posterior or self.emit == "mean") else None
+        grid = self.grid.to(log_lik.device)
+        if self.emit == "mean":
+            theta = posterior @ grid
+        else:
+            theta = grid[first_argmin(-running.reshape(N * n, -1), MAP_TIE_TOL)].reshape(N, n, 2)
+        return state, theta, posterior if with_posterior else None
 
     # --- outputs -------------------------------------------------------------
     def posterior(self, state: TensorDict) -> torch.Tensor:

@@ -18,6 +18,7 @@ from ..game.sampling import PartnerSampler
 from ..game.soft_bellman import expected_feature_counts, soft_bellman_policy
 from ..game.spec import GameSpec, check_theta
 from .base import TypeInference
+from .run import inference_pass, sampled_episodes
 
 
 def inference_error(estimates: torch.Tensor, theta_true: torch.Tensor) -> torch.Tensor:
@@ -62,7 +63,7 @@ def simulate_inference(modules: dict[str, TypeInference], theta_true: torch.Tens
 
     ``theta_true`` (N, 2): one partner per row (repeat a type for several runs). For every
     episode e = 1..E, x's episode is drawn from its soft-Bellman policy; each module sees it
-    through ``start_episode`` / ``observe_episode`` / ``end_episode``, as the transform would.
+    through :func:`~rp_torchrl.inference.run.inference_pass`, the loop the exact evaluator runs.
     Episodes are sampled several at a time (up to ``rows_per_chunk`` episodes of all rows
     together), because the cost of one sampling step is mostly fixed overhead for small N.
     ``progress(e)`` is called after each episode e.
@@ -71,24 +72,13 @@ def simulate_inference(modules: dict[str, TypeInference], theta_true: torch.Tens
     """
     theta_true = check_theta(theta_true, "theta_true").reshape(-1, 2).to(torch.float64)
     N, device = theta_true.shape[0], theta_true.device
-    # alias tables once per partner; each chunk samples rows by partner index
+    # alias tables once per partner; each draw samples rows by partner index
     sampler = PartnerSampler(soft_bellman_policy(theta_true, spec).policy, spec)
-    everyone = torch.ones(N, dtype=torch.bool, device=device)
-    states = {name: m.new_partner(m.init_state(N, device), everyone, theta_true) for name, m in modules.items()}
-    out = {name: [m.estimate(states[name])] for name, m in modules.items()}
-    per_chunk = max(1, min(episodes, rows_per_chunk // max(N, 1)))
-    done = 0
-    while done < episodes:
-        n_ep = min(per_chunk, episodes - done)
-        x_cells, x_actions = sampler.sample(torch.arange(N, device=device).repeat_interleave(n_ep), generator)
-        x_cells, x_actions = x_cells.view(N, n_ep, -1), x_actions.view(N, n_ep, -1)  # row n * n_ep + j
-        for j in range(n_ep):
-            for name, m in modules.items():
-                state = m.start_episode(states[name], everyone)
-                state = m.observe_episode(state, x_cells[:, j], x_actions[:, j])
-                states[name] = m.end_episode(state, everyone)
-                out[name].append(m.estimate(states[name]))
-            if progress is not None:
-                progress(done + j + 1)
-        done += n_ep
-    return {name: torch.stack(v, 1) for name, v in out.items()}
+    draw = sampled_episodes(sampler, torch.arange(N, device=device), generator)
+    per_draw = max(1, min(episodes, rows_per_chunk // max(N, 1)))
+    on_episode = None if progress is None else (lambda e, inferred: e and progress(e))  # episode e is done
+    out = inference_pass(modules, rows=N, episodes=episodes, draw=draw, per_draw=per_draw, true_theta=theta_true,
+                         device=device, on_episode=on_episode)
+    if progress is not None:
+        progress(episodes)
+    return out

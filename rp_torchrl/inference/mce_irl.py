@@ -7,9 +7,14 @@ observed cells x_1..x_H of that episode (H = ``spec.horizon``)::
     mu(theta)    = E_{pi^x_theta}[sum_{t=1}^{H} gamma^(t-1) phi(x_t)]   (from x's start cell)
     theta_{e+1}  = clip(theta_e + eta * (mu_hat_e - mu(theta_e)), -1, 1)
 
-mu(theta) is exact (:func:`~rp_torchrl.game.expected_feature_counts` of the soft-Bellman
-policy), so the update has no sampling noise beyond the observed episode itself. The estimate
-stays fixed inside an episode (``update_every = "episode"``).
+mu(theta) is exact (the expected feature counts of the soft-Bellman policy, by
+:func:`~rp_torchrl.game.soft_bellman.solve_soft_bellman_banded` and
+:func:`~rp_torchrl.game.soft_bellman.expected_feature_counts_banded`, which equal the dense
+reference :func:`~rp_torchrl.game.solve_soft_bellman` / :func:`~rp_torchrl.game.expected_feature_counts`
+to round-off), so the update has no sampling noise beyond the observed episode itself. The
+estimate stays fixed inside an episode (``update_every = "episode"``). Whole chunks of episodes
+(:meth:`MCEIRLInference.run_episodes`) get their mu_hat in one pass; only the theta updates,
+which depend on each other, run episode by episode.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ import torch
 from tensordict import TensorDict
 
 from ..game.kernels import cell_features, partner_reward, single_agent_kernel
-from ..game.soft_bellman import expected_feature_counts, solve_soft_bellman
+from ..game.soft_bellman import expected_feature_counts_banded, kernel_bandwidth, solve_soft_bellman_banded
 from ..game.spec import GameSpec, check_theta
 from .base import TypeInference, check_trajectories
 
@@ -28,11 +33,17 @@ from .base import TypeInference, check_trajectories
 def discounted_feature_counts(x_cells: torch.Tensor, features: torch.Tensor, gamma: float) -> torch.Tensor:
     """``mu_hat = sum_{t=1}^{T} gamma^(t-1) phi(x_t)`` of each row of cells (..., T) -> (..., F).
 
-    ``x_cells[..., 0]`` is x_1 (weight 1). ``features`` is phi, (C, F).
+    ``x_cells[..., 0]`` is x_1 (weight 1). ``features`` is phi, (C, F). Computed as the discounted
+    occupancy ``d(c) = sum_t gamma^(t-1) [x_t = c]`` (one scatter of the discounts) times phi,
+    which reads each cell index once instead of gathering a feature vector per step.
     """
-    T = x_cells.shape[-1]
+    T, C = x_cells.shape[-1], features.shape[0]
     discounts = gamma ** torch.arange(T, dtype=torch.float64, device=x_cells.device)
-    return torch.einsum("...tf,t->...f", features.to(device=x_cells.device, dtype=torch.float64)[x_cells], discounts)
+    cells = x_cells.reshape(-1, T).long()
+    occupancy = torch.zeros(cells.shape[0], C, dtype=torch.float64, device=x_cells.device)
+    occupancy.scatter_add_(1, cells, discounts.expand_as(cells))  # (rows, C)
+    mu_hat = occupancy @ features.to(device=x_cells.device, dtype=torch.float64)
+    return mu_hat.reshape(*x_cells.shape[:-1], features.shape[1])
 
 
 class MCEIRLInference(TypeInference):
@@ -55,6 +66,7 @@ class MCEIRLInference(TypeInference):
         self.register_buffer("init_theta", init)
         self.register_buffer("features", cell_features(self.spec))  # phi, (C, 2)
         self.register_buffer("kernel", single_agent_kernel(self.spec))  # P, (A, C, C)
+        self.bandwidth = kernel_bandwidth(self.kernel)  # a move changes the cell index by at most one grid row
 
     def extra_repr(self) -> str:
         return f"eta={self.eta}, init={tuple(self.init_theta.tolist())}"
@@ -62,8 +74,8 @@ class MCEIRLInference(TypeInference):
     # --- state ---------------------------------------------------------------
     def init_state(self, batch_size: int, device=None) -> TensorDict:
         theta = self.init_theta.to(device).expand(batch_size, 2).clone()
-        # soft_v: x's soft value function for the current estimate, kept to warm-start the next
-        # solve (the estimate moves little between episodes); NaN = not solved yet.
+        # soft_v: x's soft value function for the current estimate (to first order), kept to
+        # warm-start the next solve (the estimate moves little between episodes); NaN = not solved yet.
         soft_v = torch.full((batch_size, self.spec.num_cells), float("nan"), dtype=torch.float64, device=device)
         return TensorDict(theta=theta, mu_hat=torch.zeros_like(theta), soft_v=soft_v, batch_size=[batch_size], device=device)
 
@@ -88,35 +100,72 @@ class MCEIRLInference(TypeInference):
         check_trajectories(x_cells, x_actions, self.spec.num_cells)
         if x_cells.ndim != 2 or x_cells.shape[0] != state.batch_size[0]:
             raise ValueError(f"x_cells must have shape (N, T) with N = {state.batch_size[0]}; got {tuple(x_cells.shape)}")
-        if x_cells.shape[1] != self.spec.horizon:
-            # mu(theta) is the expectation over a spec.horizon-step episode: a shorter observed
-            # episode would bias every update toward smaller counts.
-            raise ValueError(f"MCE-IRL needs whole episodes of game.horizon = {self.spec.horizon} steps; got T = {x_cells.shape[1]}")
+        self._check_horizon(x_cells)
         state["mu_hat"] += discounted_feature_counts(x_cells, self.features, self.spec.gamma).to(state["mu_hat"])
         return state
+
+    def _check_horizon(self, x_cells: torch.Tensor) -> None:
+        if x_cells.shape[-1] != self.spec.horizon:
+            # mu(theta) is the expectation over a spec.horizon-step episode: a shorter observed
+            # episode would bias every update toward smaller counts.
+            raise ValueError(f"MCE-IRL needs whole episodes of game.horizon = {self.spec.horizon} steps; "
+                             f"got T = {x_cells.shape[-1]}")
+
+    def _check_chunk(self, state: TensorDict, x_cells: torch.Tensor, x_actions: torch.Tensor) -> None:
+        super()._check_chunk(state, x_cells, x_actions)
+        self._check_horizon(x_cells)
 
     def expected_counts(self, theta: torch.Tensor, soft_v: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``mu(theta)``: exact expected discounted feature counts of x's soft-Bellman policy, (N, 2),
         and that policy's soft values (N, C). ``soft_v`` warm-starts the solve."""
-        kernel = self.kernel.to(theta.device)
+        mu, soft_v, _ = self._solve(theta, soft_v)
+        return mu, soft_v
+
+    def _solve(self, theta: torch.Tensor, soft_v: torch.Tensor | None
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(mu(theta) (N, 2), soft V (N, C), dV/dtheta (N, C, 2))`` of x's soft-Bellman policy for theta."""
+        kernel, spec = self.kernel.to(theta.device), self.spec
         # soft_bellman_policy(theta, spec) with the kernel built once: rebuilding it (Python
         # loops) costs more than the whole solve for a small batch, and this runs every episode.
-        sol = solve_soft_bellman(partner_reward(theta, self.spec), kernel, self.spec.gamma, self.spec.tau, v0=soft_v)
-        mu = expected_feature_counts(sol.policy, kernel, self.features.to(theta.device),
-                                     self.spec.start_x, self.spec.gamma, self.spec.horizon)
-        return mu, sol.v
+        sol = solve_soft_bellman_banded(partner_reward(theta, spec), kernel, spec.gamma, spec.tau, v0=soft_v,
+                                        bandwidth=self.bandwidth)
+        mu, dv_dtheta = expected_feature_counts_banded(sol.policy, kernel, self.features.to(theta.device),
+                                                       start=spec.start_x, gamma=spec.gamma, horizon=spec.horizon,
+                                                       bandwidth=self.bandwidth)
+        return mu, sol.v, dv_dtheta
+
+    def _update(self, theta: torch.Tensor, mu_hat: torch.Tensor, soft_v: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One MCE-IRL step ``clip(theta + eta (mu_hat - mu(theta)), -1, 1)`` (N, 2), and the warm start
+        of the next solve (N, C): the soft values at the new theta to first order,
+        ``V(theta') ~ V(theta) + dV/dtheta (theta' - theta)``, so Newton starts a step closer."""
+        warm = None if torch.isnan(soft_v).any() else soft_v
+        mu, soft_v, dv_dtheta = self._solve(theta, warm)
+        new_theta = (theta + self.eta * (mu_hat - mu)).clamp(-1.0, 1.0)
+        return new_theta, soft_v + (dv_dtheta @ (new_theta - theta)[:, :, None])[:, :, 0]
 
     def end_episode(self, state: TensorDict, mask: torch.Tensor) -> TensorDict:
         """``theta <- clip(theta + eta * (mu_hat - mu(theta)), -1, 1)`` for the masked rows."""
         rows = mask.reshape(-1).nonzero()[:, 0]
         if len(rows):
-            theta, mu_hat, soft_v = state["theta"][rows], state["mu_hat"][rows], state["soft_v"][rows]
-            warm = None if torch.isnan(soft_v).any() else soft_v
-            mu, state["soft_v"][rows] = self.expected_counts(theta, warm)
-            step = self.eta * (mu_hat - mu)
-            state["theta"][rows] = (theta + step).clamp(-1.0, 1.0)
+            state["theta"][rows], state["soft_v"][rows] = self._update(state["theta"][rows], state["mu_hat"][rows],
+                                                                       state["soft_v"][rows])
             state["mu_hat"][rows] = 0.0
         return state
+
+    def run_episodes(self, state: TensorDict, x_cells: torch.Tensor, x_actions: torch.Tensor, *,
+                     with_posterior: bool = False) -> tuple[TensorDict, torch.Tensor, None]:
+        """n whole episodes per row (N, n, T): mu_hat of all of them at once, then the n updates in order."""
+        self._check_chunk(state, x_cells, x_actions)
+        mu_hat = discounted_feature_counts(x_cells, self.features, self.spec.gamma)  # (N, n, 2)
+        theta, soft_v = state["theta"], state["soft_v"]
+        out = torch.empty(*mu_hat.shape, dtype=torch.float64, device=theta.device)
+        for j in range(mu_hat.shape[1]):
+            theta, soft_v = self._update(theta, mu_hat[:, j].to(theta), soft_v)
+            out[:, j] = theta
+        state["theta"], state["soft_v"] = theta, soft_v
+        state["mu_hat"].zero_()
+        return state, out, None
 
     def estimate(self, state: TensorDict) -> torch.Tensor:
         return state["theta"].clone()

@@ -1,0 +1,25 @@
+"""Random streams that belong to a partner or a test type, not to the batch it is computed in.
+
+A protocol's randomness (x's moves, Rand's draws) is keyed by what it belongs to: a test type's
+index in its grid, a partner's index in its protocol. Each key gets its own ``torch.Generator``
+seeded by :func:`stream_seed`, so a row's draws do not depend on which other rows share its batch:
+a slice of the test types (``eval.shard``) draws exactly what the whole run draws for those types.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import torch
+
+
+def stream_seed(seed: int, key: int) -> int:
+    """A 63-bit seed for the stream of ``key`` under the run's ``seed``: distinct (seed, key) pairs get
+    unrelated streams (a hash, not ``seed + key``, whose streams would overlap across seeds)."""
+    digest = hashlib.sha256(f"rp_torchrl/{int(seed)}/{int(key)}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") & (2**63 - 1)
+
+
+def stream_generators(seed: int, keys, device=None) -> list[torch.Generator]:
+    """One generator per key, seeded by :func:`stream_seed`."""
+    return [torch.Generator(device=device).manual_seed(stream_seed(seed, int(key))) for key in keys]

@@ -1,0 +1,175 @@
+"""The one inference pass: x's episodes fed to one or several inference modules, estimates before every episode.
+
+SPEC.md's test phase seen from the inference side. Agent x ignores y, so its episodes can be
+drawn before anything acts on the estimates: every row is a fresh partner (each module back to
+its prior), and for episode e = 1..E every module emits theta_e (and its posterior, where asked),
+then takes in x's whole episode e (``start_episode``, the episode's steps, ``end_episode``).
+
+* One draw serves every module: several modules (MCE-IRL and Bayes, say) see the same episodes.
+* Episodes come in draws of ``per_draw`` per row (one sampler call for all rows), and each draw
+  is handed to the modules in blocks (:meth:`~rp_torchrl.inference.TypeInference.run_episodes`),
+  so that a module can batch its work over the block (Bayes: one GEMM; MCE-IRL: one pass for
+  mu_hat); the estimates are those of the episode-by-episode life cycle.
+
+:func:`inference_pass` is the loop that the exact evaluator (:mod:`rp_torchrl.evaluation.protocol`),
+:func:`~rp_torchrl.inference.evaluation.simulate_inference` and
+:meth:`~rp_torchrl.inference.TypeInference.infer` share; :func:`sampled_episodes` and
+:func:`given_episodes` are its two sources of episodes.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Mapping
+
+import torch
+from tensordict import TensorDict
+
+from ..game.sampling import PartnerSampler
+from ..game.streams import stream_generators
+from .base import TypeInference
+
+# draw(e, n): x's episodes e..e+n-1 (0-based) of every row, (x_cells, x_actions), each (N, n, T)
+Draw = Callable[[int, int], tuple[torch.Tensor, torch.Tensor]]
+# A block of episodes handed to the modules holds at most this many (row, step) or (row, grid point)
+# elements: enough that per-block overhead vanishes, few enough that its int64 indices and its
+# posteriors stay near 64 MB.
+BLOCK_ELEMENTS = 2**23
+
+
+def sampled_episodes(sampler: PartnerSampler, type_idx: torch.Tensor, generator: torch.Generator | None = None) -> Draw:
+    """Episodes drawn from x's sampler, one ``sampler.sample`` call per draw for all rows.
+
+    Row n is a partner of type ``type_idx[n]`` (an index into the sampler's policies); in a draw of
+    n episodes, sampled row ``n * n_draw + j`` is episode j of partner n. Stored as uint8 (the
+    protocol holds ~10^5 episodes of 500 steps at once).
+    """
+    N = type_idx.shape[0]
+    dtype = torch.uint8 if sampler.spec.num_cells <= 256 else torch.long
+
+    def draw(e: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        cells, actions = sampler.sample(type_idx.repeat_interleave(n, 0), generator, dtype=dtype)
+        return cells.view(N, n, -1), actions.view(N, n, -1)
+
+    return draw
+
+
+def streamed_episodes(sampler: PartnerSampler, type_idx: torch.Tensor, *, type_keys: torch.Tensor, runs: int,
+                      seed: int) -> Draw:
+    """Episodes of x whose randomness belongs to each test type, not to the batch.
+
+    The rows are ``runs`` partners per type, type-major (row ``k * runs + r`` has type
+    ``type_idx[k * runs + r] = k``, an index into the sampler's policies). Type k draws from its own
+    generator, seeded by :func:`~rp_torchrl.game.streams.stream_seed` (``seed``, ``type_keys[k]``): for every episode, in
+    order, one (runs, T) block of uniforms. A row's episodes thus depend on its type's key, its run
+    and the episode only, not on which other types share the batch nor on how many episodes a
+    draw fetches: the shards of a protocol (``eval.shard``) give the rows of the whole run exactly.
+    """
+    K, R, T = len(type_keys), int(runs), sampler.spec.horizon
+    if type_idx.shape[0] != K * R:
+        raise ValueError(f"streamed_episodes needs {R} rows per type for {K} types; got {type_idx.shape[0]} rows")
+    device = type_idx.device
+    generators = stream_generators(seed, type_keys.tolist(), device)
+    dtype = torch.uint8 if sampler.spec.num_cells <= 256 else torch.long
+
+    def draw(e: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        # sampled row (k * R + r) * n + j is episode e + j of run r of type k; uniforms time-major
+        uniforms = torch.empty(T, K, R, n, dtype=torch.float64, device=device)
+        for j in range(n):
+            for k, generator in enumerate(generators):
+                uniforms[:, k, :, j] = torch.rand(R, T, generator=generator, dtype=torch.float64, device=device).T
+        cells, actions = sampler.sample(type_idx.repeat_interleave(n, 0), dtype=dtype,
+                                        uniforms=uniforms.view(T, K * R * n))
+        return cells.view(K * R, n, -1), actions.view(K * R, n, -1)
+
+    return draw
+
+
+def given_episodes(x_cells: torch.Tensor, x_actions: torch.Tensor) -> Draw:
+    """Episodes already at hand, (N, E, T) each."""
+    return lambda e, n: (x_cells[:, e:e + n], x_actions[:, e:e + n])
+
+
+def _emitted(theta: torch.Tensor, posterior: torch.Tensor | None) -> TensorDict:
+    """What a module emits for one episode; contiguous, as ``estimate`` returns it (a slice of a
+    block's (N, n, 2) estimates is strided, and downstream round-off may depend on the layout)."""
+    if posterior is None:
+        return TensorDict(theta_t=theta.contiguous(), batch_size=theta.shape[:1])
+    return TensorDict(theta_t=theta.contiguous(), theta_posterior=posterior.contiguous(), batch_size=theta.shape[:1])
+
+
+@torch.no_grad()
+def inference_pass(modules: Mapping[str, TypeInference], *, rows: int, episodes: int, draw: Draw | None, per_draw: int,
+                   true_theta: torch.Tensor | None = None, partner_keys: torch.Tensor | None = None, device=None,
+                   on_episode: Callable[[int, dict[str, TensorDict]], None] | None = None,
+                   with_posterior: bool = False, store: bool = True) -> dict[str, torch.Tensor]:
+    """Run ``modules`` on the same episodes of x: ``rows`` fresh partners, ``episodes`` episodes each.
+
+    Args:
+        modules: name -> inference module; all see the same drawn episodes.
+        rows: N, the number of partners.
+        episodes: E.
+        draw: the source of episodes (:func:`sampled_episodes`, :func:`given_episodes`); never
+            called when no module observes x (oracle, fixed, random), and may then be None.
+        per_draw: episodes per row that one call of ``draw`` fetches.
+        true_theta: (N, 2), offered to ``new_partner`` (the oracle needs it).
+        partner_keys: (N,) int64, offered to ``new_partner``: each partner's name in its protocol,
+            for modules that draw per partner (Rand), so that their draws do not depend on the batch.
+        device: where the states live (default: ``true_theta``'s device, else the CPU).
+        on_episode: ``on_episode(e, {name: TensorDict})`` for e = 0..E-1, in order, with what each
+            module emits for episode e (before seeing it): ``theta_t`` (N, 2) and, with
+            ``with_posterior``, ``theta_posterior`` (N, posterior_size) for modules that have one.
+        with_posterior: compute the posteriors for ``on_episode``.
+        store: return the estimates.
+
+    Returns:
+        ``{name: (N, E + 1, 2)}`` (empty with ``store=False``): index e is the estimate used in
+        episode e + 1 (0-based: before episode e), index E the estimate after the last episode.
+    """
+    if device is None:
+        device = true_theta.device if true_theta is not None else torch.device("cpu")
+    everyone = torch.ones(rows, dtype=torch.bool, device=device)
+    states = {name: m.new_partner(m.init_state(rows, device), everyone, true_theta, partner_keys) for name, m in modules.items()}
+
+    def emit(m: TypeInference, state: TensorDict) -> tuple[torch.Tensor, torch.Tensor | None]:
+        if with_posterior and m.posterior_size is not None:
+            return m.estimate_and_posterior(state)
+        return m.estimate(state), None
+
+    current = {name: emit(m, states[name]) for name, m in modules.items()}  # what each module emits now
+    out = {}
+    if store:
+        out = {name: torch.empty(rows, episodes + 1, 2, dtype=torch.float64, device=device) for name in modules}
+        for name, (theta, _) in current.items():
+            out[name][:, 0] = theta
+    observing = any(m.observes for m in modules.values())
+    # grid points a block's posteriors span (the posterior-mean modules make them whether asked or not)
+    width = max(m.posterior_size or 1 for m in modules.values())
+    e = 0
+    while e < episodes:
+        n_draw = min(per_draw, episodes - e)
+        x_cells, x_actions = draw(e, n_draw) if observing else (None, None)
+        steps = x_cells.shape[-1] if observing else 1
+        block = max(1, BLOCK_ELEMENTS // (rows * max(steps, width)))
+        for j0 in range(0, n_draw, block):
+            n = min(block, n_draw - j0)
+            after = {}  # name -> (theta (N, n, 2), posterior (N, n, K) | None) after each episode of the block
+            for name, m in modules.items():
+                if m.observes:
+                    states[name], thetas, posteriors = m.run_episodes(
+                        states[name], x_cells[:, j0:j0 + n], x_actions[:, j0:j0 + n], with_posterior=with_posterior)
+                    after[name] = (thetas, posteriors if with_posterior else None)
+                else:  # its estimate ignores x: the same for every episode
+                    theta, posterior = current[name]
+                    after[name] = (theta[:, None].expand(rows, n, 2),
+                                   None if posterior is None else posterior[:, None].expand(rows, n, -1))
+            if on_episode is not None:
+                for i in range(n):
+                    on_episode(e + j0 + i, {name: _emitted(*current[name]) for name in modules})
+                    current = {name: (th[:, i], None if po is None else po[:, i]) for name, (th, po) in after.items()}
+            else:
+                current = {name: (th[:, -1], None if po is None else po[:, -1]) for name, (th, po) in after.items()}
+            if store:
+                for name, (thetas, _) in after.items():
+                    out[name][:, e + j0 + 1:e + j0 + n + 1] = thetas
+        e += n_draw
+    return out
