@@ -33,14 +33,16 @@ from omegaconf import OmegaConf
 
 # figures first: it picks matplotlib's file-only backend before pyplot is imported
 from .evaluation.figures import curve_figure, heatmap_figure, plt
-from .evaluation.results import DEFAULT_REPORT_EPISODES, ProtocolResults
+from .evaluation.results import DEFAULT_REPORT_EPISODES, ProtocolResults, atomic_write_bytes, merge_shards
 
 log = logging.getLogger("rp_torchrl.report")
 
 __all__ = ["CURVES", "DEFAULT_CONFIDENCE", "DEFAULT_RESAMPLES", "Estimate", "HEATMAPS", "NoRunsFound", "RunSummary",
            "STATISTICS", "SweepRun", "SweepSummary", "bootstrap_over_runs", "curve_figure", "curve_figures",
-           "episode_tables", "find_run_folders", "heatmap_figure", "heatmap_figures", "latest_sweep", "load_sweep",
-           "main", "report_json", "report_markdown", "reported_episodes", "results_by_label", "runs_table",
+           "episode_tables", "find_run_folders", "heatmap_figure", "heatmap_figures", "incomplete_jobs", "latest_sweep",
+           "load_sweep",
+           "main", "merge_sharded_runs", "report_json", "report_markdown", "reported_episodes", "results_by_label",
+           "runs_table",
            "save_figures", "summarize", "summarize_run", "write_report"]
 
 RESULTS_FILE = "results.npz"
@@ -95,6 +97,8 @@ class SweepRun:
     results: ProtocolResults
     job_seconds: float | None = None  # first to last line of the run's log (training + test phase)
     overrides: tuple[str, ...] = ()
+    shards: list[Path] = field(default_factory=list)  # the shard folders merged into this run (eval.shard)
+    missing_shards: list[str] = field(default_factory=list)  # "I/N" of the shards not found
 
 
 def find_run_folders(sweep: str | Path) -> list[Path]:
@@ -130,12 +134,76 @@ def _natural_key(folder: Path, root: Path) -> list:
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", str(folder.relative_to(root)))]
 
 
-def load_sweep(sweep: str | Path) -> list[SweepRun]:
-    """The runs of a sweep, loaded and labelled (labels are unique: see :func:`_unique_labels`)."""
-    runs = [_load_run(folder) for folder in find_run_folders(sweep)]
+def incomplete_jobs(sweep: str | Path) -> list[str]:
+    """The job folders of a sweep without a result: a failed, killed or unfinished job has its
+    ``.hydra/config.yaml`` but no ``results.npz``. One line each: the folder and the last line of its log."""
+    sweep = Path(sweep)
+    problems = []
+    for config in sorted(sweep.rglob(str(HYDRA_CONFIG)), key=lambda p: _natural_key(p.parent.parent, sweep)):
+        folder = config.parent.parent
+        if not (folder / RESULTS_FILE).is_file():
+            problems.append(_problem(folder, sweep, f"no {RESULTS_FILE}"))
+    return problems
+
+
+def _problem(folder: Path, sweep: Path, reason: str) -> str:
+    tail = ""
+    for log_file in sorted(folder.glob("*.log")):
+        lines = [line for line in log_file.read_text(errors="replace").splitlines() if line.strip()]
+        tail = lines[-1][-200:] if lines else tail
+    name = str(folder.relative_to(sweep)) if folder != sweep else folder.name
+    return f"{name}: {reason}" + (f" (its log ends: {tail})" if tail else "")
+
+
+def load_sweep(sweep: str | Path, problems: list[str] | None = None) -> list[SweepRun]:
+    """The runs of a sweep, loaded and labelled (labels are unique: see :func:`_unique_labels`). A run
+    whose results.npz cannot be read is skipped with a warning naming its folder, and listed in
+    ``problems`` where a list is given."""
+    sweep = Path(sweep)
+    loaded = []
+    for folder in find_run_folders(sweep):
+        try:
+            loaded.append(_load_run(folder))
+        except Exception as error:  # a truncated zip, a missing array, a broken config: skip the run, say so
+            reason = f"unreadable {RESULTS_FILE} ({type(error).__name__}: {error})"
+            log.warning("skipping %s: %s", folder, reason)
+            if problems is not None:
+                problems.append(_problem(folder, sweep, reason))
+    if not loaded:
+        raise NoRunsFound(f"no readable run under {sweep}: every {RESULTS_FILE} failed to load")
+    runs = merge_sharded_runs(loaded)
     for run, label in zip(runs, _unique_labels(runs, Path(sweep))):
         run.label = label
     return runs
+
+
+SHARD_KEY = "eval.shard"
+
+
+def _without_shard(overrides: tuple[str, ...]) -> tuple[str, ...]:
+    return tuple(o for o in overrides if o.split("=", 1)[0].lstrip("+~") != SHARD_KEY)
+
+
+def merge_sharded_runs(runs: list[SweepRun]) -> list[SweepRun]:
+    """Runs of one protocol split by ``eval.shard`` (same label and overrides but the shard) merged
+    into one run each, in the place of its first shard; the shards not found are listed on it."""
+    groups: dict[tuple, list[SweepRun]] = {}
+    for run in runs:
+        key = (run.label, _without_shard(run.overrides)) if run.results.shard else (id(run),)
+        groups.setdefault(key, []).append(run)
+    merged = []
+    for group in groups.values():
+        first = group[0]
+        if not first.results.shard:
+            merged.append(first)
+            continue
+        results, missing = merge_shards([run.results for run in group])
+        seconds = [run.job_seconds for run in group if run.job_seconds is not None]
+        merged.append(SweepRun(folder=first.folder.parent, label=first.label, algo=first.algo, inference=first.inference,
+                               results=results, job_seconds=sum(seconds) if seconds else None,
+                               overrides=_without_shard(first.overrides), shards=[run.folder for run in group],
+                               missing_shards=missing))
+    return merged
 
 
 def results_by_label(runs: list[SweepRun]) -> dict[str, ProtocolResults]:
@@ -346,10 +414,14 @@ def summarize_run(run: SweepRun, episodes=DEFAULT_REPORT_EPISODES, n_resamples: 
 
 def summarize(runs: list[SweepRun], sweep: str | Path, episodes=DEFAULT_REPORT_EPISODES,
               n_resamples: int = DEFAULT_RESAMPLES, seed: int = 0,
-              confidence: float = DEFAULT_CONFIDENCE) -> SweepSummary:
-    """The table's numbers for every run, and notes on anything that makes runs hard to compare."""
+              confidence: float = DEFAULT_CONFIDENCE, incomplete: list[str] | None = None) -> SweepSummary:
+    """The table's numbers for every run, and notes on anything that makes runs hard to compare
+    (``incomplete``: the jobs that left no readable result, :func:`incomplete_jobs`)."""
     summaries = [summarize_run(run, episodes, n_resamples, seed, confidence) for run in runs]
     notes = []
+    if incomplete:
+        notes.append(f"{len(incomplete)} job(s) of the sweep left no readable result and are not in the report: "
+                     + "; ".join(incomplete) + ".")
     protocols = {_protocol(run.results) for run in runs}
     if len(protocols) > 1:
         notes.append("The runs do not share one protocol (types x runs x episodes, mode): "
@@ -362,6 +434,13 @@ def summarize(runs: list[SweepRun], sweep: str | Path, episodes=DEFAULT_REPORT_E
         notes.append("Runs that scored a subset of their episodes (eval.score_episodes): " + ", ".join(partial)
                      + ". Their curves pass through those episodes and their mean regret vs Oracle averages "
                      "them only, so it weighs early episodes more than a run that scored all.")
+    for run in runs:
+        if run.shards:
+            note = f"{run.label}: merged from {len(run.shards)} shards (eval.shard)"
+            if run.missing_shards:
+                note += (f"; MISSING shards {', '.join(run.missing_shards)}: its figures cover "
+                         f"{run.results.totals.shape[0]} of {run.results.grid_size} test types")
+            notes.append(note + ".")
     all_episodes = sorted({e for s in summaries for e in s.at_episode})
     return SweepSummary(sweep=Path(sweep), episodes=all_episodes, runs=summaries, n_resamples=n_resamples,
                         seed=seed, confidence=confidence, notes=notes)
@@ -472,6 +551,7 @@ def report_json(summary: SweepSummary) -> dict:
             "label": s.run.label, "folder": str(s.run.folder), "algo": s.run.algo, "inference": s.run.inference,
             "mode": s.run.results.mode, "shape": list(s.run.results.totals.shape),
             "test_phase_s": _number_or_none(s.run.results.wall_time), "job_s": _number_or_none(s.run.job_seconds),
+            "shards": [str(folder) for folder in s.run.shards], "missing_shards": s.run.missing_shards,
             "mean_regret": s.mean_regret.as_dict(),
             "at_episode": {str(e): {k: v.as_dict() for k, v in stats.items()} for e, stats in s.at_episode.items()},
         } for s in summary.runs],
@@ -488,14 +568,17 @@ def write_report(sweep: str | Path, out: str | Path | None = None, episodes=DEFA
     returns the path of report.md."""
     sweep = Path(sweep)
     out = Path(out) if out is not None else sweep / "report"
-    runs = load_sweep(sweep)
+    incomplete = incomplete_jobs(sweep)
+    runs = load_sweep(sweep, incomplete)
     log.info("%d runs under %s: %s", len(runs), sweep, ", ".join(run.label for run in runs))
     results = results_by_label(runs)
     figures = save_figures({**curve_figures(results), **heatmap_figures(results)}, out)
-    summary = summarize(runs, sweep, episodes, n_resamples, seed, confidence)
-    (out / "report.json").write_text(json.dumps(report_json(summary), indent=2, allow_nan=False))
+    for problem in incomplete:
+        log.warning("not in the report: %s", problem)
+    summary = summarize(runs, sweep, episodes, n_resamples, seed, confidence, incomplete)
+    atomic_write_bytes(out / "report.json", json.dumps(report_json(summary), indent=2, allow_nan=False).encode())
     path = out / "report.md"
-    path.write_text(report_markdown(summary, figures))
+    atomic_write_bytes(path, report_markdown(summary, figures).encode())
     return path
 
 

@@ -146,3 +146,27 @@ def test_notebook_draws_the_figures_and_the_table(sweep, monkeypatch):
     assert sum("image/png" in out.get("data", {}) for out in outputs) == len(FIGURES)
     tables = "".join(out["data"]["text/markdown"] for out in outputs if "text/markdown" in out.get("data", {}))
     assert all(f"| {label} |" in tables for label in LABELS) and "### Episode 3" in tables
+
+
+def test_failed_and_unreadable_jobs_are_named_and_the_rest_reported(sweep, tmp_path, caplog):
+    """A job that left no results.npz (failed, killed) and one whose results.npz is truncated are
+    listed by folder in the report; the readable runs are reported as usual."""
+    copy = tmp_path / "sweep"
+    shutil.copytree(sweep, copy)
+    first, second = report.find_run_folders(copy)
+    (first / "results.npz").unlink()  # a job that died before writing its results
+    killed = copy / "9_oracle" / ".hydra"
+    killed.mkdir(parents=True)
+    (killed / "config.yaml").write_text("algo:\n  name: oracle\n")
+    truncated = tmp_path / "truncated"
+    shutil.copytree(sweep, truncated)
+    victim = report.find_run_folders(truncated)[1]
+    data = (victim / "results.npz").read_bytes()
+    (victim / "results.npz").write_bytes(data[: len(data) // 2])
+    with caplog.at_level("WARNING", logger="rp_torchrl.report"):
+        text = report.write_report(copy, tmp_path / "out", n_resamples=99).read_text()
+        truncated_text = report.write_report(truncated, tmp_path / "out2", n_resamples=99).read_text()
+    assert f"{first.name}: no results.npz" in text and "9_oracle: no results.npz" in text
+    assert f"| {report.load_sweep(copy)[0].label} |" in text  # the job that finished is still there
+    assert f"{victim.name}: unreadable results.npz" in truncated_text
+    assert any(victim.name in message and "skipping" in message for message in caplog.messages)

@@ -5,3 +5,4 @@ runs: 4
 episodes: 100
 mode: exact
 score_episodes: all  # all | log | a list of episodes: where the exact mode computes G (inference runs throughout)
+shard: null         # I/N: only the I-th of N slices of the test types (a sweep over shards: report merges them)

@@ -56,14 +56,16 @@ def heatmap_figure(runs: dict[str, ProtocolResults], what: str = "total_reward",
         if e + 1 not in res.scored_episodes:
             raise ValueError(f"episode must be one that the run {name!r} scored; got {e + 1}")
         data = {"total_reward": res.totals, "regret": res.regret, "inference_error": res.inference_error}[what]
-        values[name] = data[:, :, e].mean(1).numpy()
-    vmin, vmax = min(v.min() for v in values.values()), max(v.max() for v in values.values())
+        # on the protocol's whole grid: the types of missing shards (eval.shard) stay blank (NaN)
+        grid = np.full(res.grid_size, np.nan)
+        grid[res.type_index.numpy()] = data[:, :, e].mean(1).numpy()
+        values[name] = grid
+    vmin, vmax = min(np.nanmin(v) for v in values.values()), max(np.nanmax(v) for v in values.values())
     for ax, name in zip(axes.flat, names):
-        res = runs[name]
-        n = int(round(len(res.types) ** 0.5))
-        # cells centred on the grid's types: the extent reaches half a step beyond the extreme ones
-        half = (float(res.types.max()) - float(res.types.min())) / max(n - 1, 1) / 2
-        lo, hi = float(res.types.min()) - half, float(res.types.max()) + half
+        n = int(round(len(values[name]) ** 0.5))
+        # cells centred on the grid's types (Theta = [-1, 1]^2): the extent reaches half a step beyond
+        half = 1.0 / max(n - 1, 1)
+        lo, hi = -1.0 - half, 1.0 + half
         im = ax.imshow(values[name].reshape(n, n), origin="lower", extent=(lo, hi, lo, hi), vmin=vmin, vmax=vmax,
                        cmap="viridis" if what == "total_reward" else "magma_r")
         ax.set_title(name, fontsize=9)

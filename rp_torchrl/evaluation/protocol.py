@@ -29,13 +29,18 @@ from ..game.sampling import PartnerSampler
 from ..game.soft_bellman import soft_bellman_policy
 from ..game.solvers import episode_return
 from ..game.spec import GameSpec, grid_points_per_side, theta_grid
-from ..game.tables import best_responses, cached, cached_value_table
+from ..game.tables import cached, optimal_values, value_table
 from ..inference.base import TypeInference
+from ..inference.run import inference_pass as run_inference_pass
+from ..inference.run import streamed_episodes
 from ..policies.base import TypeConditionedPolicy
 from .results import ProtocolResults
 from .returns import ExpectedReturns
 
 MODES = ("exact", "rollout")
+# How the exact mode draws x's episodes, part of the inference pass's cache key: a change of the
+# random streams must not reuse estimates drawn the old way.
+STREAMS = "per-type streams/1"
 
 
 @dataclass
@@ -51,9 +56,14 @@ class EvalConfig:
     # The inference runs through every episode either way; only G is skipped (NaN) elsewhere.
     # For a policy whose table changes with every estimate (AdaptDQN), G dominates the cost.
     score_episodes: str | list = "all"
+    # "I/N": run only the I-th (1-based) of N disjoint slices of the test types (every N-th type from
+    # the I-th), so that a sweep over shards spreads one protocol over many jobs; None: all types.
+    # Every partner's random stream is its own, so the merged shards equal the unsharded run.
+    shard: str | None = None
 
     def __post_init__(self):
         grid_points_per_side(self.type_step, "eval.type_step")
+        self.shard_index, self.shard_count = parse_shard(self.shard, len(theta_grid(self.type_step)))
         for name in ("runs", "episodes"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -61,12 +71,35 @@ class EvalConfig:
         if self.mode not in MODES:
             raise ValueError(f"eval.mode must be one of {MODES}; got {self.mode!r}")
         self.scored = scored_episodes(self.score_episodes, self.episodes)
+        if self.mode == "rollout" and self.shard_count > 1:
+            raise ValueError(f"eval.shard needs eval.mode=exact (a rollout's env draws for its whole batch at once, "
+                             f"so a shard would not reproduce the whole run's rows); got eval.shard={self.shard!r}")
         if self.mode == "rollout" and len(self.scored) < self.episodes:
             raise ValueError("eval.score_episodes must be 'all' with eval.mode=rollout (a rollout samples every "
                              f"episode's reward anyway); got {self.score_episodes!r}")
 
 
 SCORE_EPISODES = ("all", "log")
+
+
+def parse_shard(shard, num_types: int) -> tuple[int, int]:
+    """``"I/N"`` -> (I, N) with 1 <= I <= N <= num_types; None -> (1, 1), the whole grid."""
+    if shard is None:
+        return 1, 1
+    allowed = f"null or 'I/N' with integers 1 <= I <= N <= {num_types} (the number of test types), e.g. 2/8"
+    try:
+        i, n = (int(part) for part in str(shard).split("/"))
+    except ValueError:
+        raise ValueError(f"eval.shard must be {allowed}; got {shard!r}") from None
+    if not 1 <= i <= n <= num_types:
+        raise ValueError(f"eval.shard must be {allowed}; got {shard!r}")
+    return i, n
+
+
+def shard_type_index(shard_index: int, shard_count: int, num_types: int) -> torch.Tensor:
+    """Grid indices of the test types of shard I of N: every N-th type from the (I-1)-th, so that each
+    shard holds easy and hard types alike and the shards' costs are close."""
+    return torch.arange(shard_index - 1, num_types, shard_count)
 
 
 def log_spaced_episodes(episodes: int, per_decade: int = 20) -> list[int]:
@@ -107,78 +140,72 @@ def check_compatible(mode: str, inference: TypeInference) -> None:
                          f"{type(inference).__name__} updates every {inference.update_every} (use eval.mode=rollout)")
 
 
-def _inferred(inference: TypeInference, state: TensorDict, with_posterior: bool) -> TensorDict:
-    if not (with_posterior and inference.posterior_size is not None):
-        return TensorDict(theta_t=inference.estimate(state), batch_size=state.batch_size)
-    theta, posterior = inference.estimate_and_posterior(state)
-    return TensorDict(theta_t=theta, theta_posterior=posterior, batch_size=state.batch_size)
-
-
 def _episodes_per_draw(episodes: int, rows: int, sample_rows: int) -> int:
     """How many of x's episodes per row one draw samples (``sample_rows`` episodes at most)."""
     return max(1, min(episodes, sample_rows // rows))
 
 
-def _inference_pass(inference: TypeInference, spec: GameSpec, types: torch.Tensor, type_idx: torch.Tensor, episodes: int,
-                    seed: int, sample_rows: int, on_episode: Callable[[int, TensorDict], None],
-                    with_posterior: bool = False) -> None:
-    """The test phase seen from the inference module: a fresh partner per row, then per episode
-    ``on_episode(e, inferred)`` with what the module emits at the episode's start, then x's
-    sampled episode (x ignores y) and the module's update."""
-    device, N, T = types.device, len(type_idx), spec.horizon
-    everyone = torch.ones(N, dtype=torch.bool, device=device)
-    state = inference.new_partner(inference.init_state(N, device), everyone, types[type_idx])
-    if not inference.observes:  # its estimate ignores x: nothing to sample or update
-        inferred = _inferred(inference, state, with_posterior)
-        for e in range(episodes):
-            on_episode(e, inferred)
-        return
-    generator = torch.Generator(device=device).manual_seed(seed)
-    partner = PartnerSampler(soft_bellman_policy(types, spec).policy, spec)
-    # x's episodes are i.i.d. given its type (it always restarts and ignores y): draw several
-    # at once, compactly stored, and feed them one by one.
-    per_draw = _episodes_per_draw(episodes, N, sample_rows)
-    for e in range(episodes):
-        on_episode(e, _inferred(inference, state, with_posterior))
-        j = e % per_draw
-        if j == 0:
-            n_draw = min(per_draw, episodes - e)
-            cells, acts = partner.sample(type_idx.repeat_interleave(n_draw, 0), generator, dtype=torch.uint8)
-            drawn = (cells.view(N, n_draw, T), acts.view(N, n_draw, T))
-        x_cells, x_actions = (x[:, j].long() for x in drawn)
-        state = inference.start_episode(state, everyone)
-        state = inference.observe_episode(state, x_cells, x_actions)
-        state = inference.end_episode(state, everyone)
+def _inference_pass(inference: TypeInference, spec: GameSpec, *, partner_policy: torch.Tensor, types: torch.Tensor,
+                    type_keys: torch.Tensor, runs: int, episodes: int, seed: int, sample_rows: int,
+                    on_episode: Callable[[int, TensorDict], None] | None = None, with_posterior: bool = False,
+                    store: bool = False) -> torch.Tensor | None:
+    """The test phase seen from the inference module (:func:`~rp_torchrl.inference.run.inference_pass`):
+    ``runs`` fresh partners per type (row ``k * runs + r``), then per episode ``on_episode(e, inferred)``
+    with what the module emits at the episode's start, then x's sampled episode (x ignores y) and the
+    module's update. ``partner_policy`` (K, C, A) is x's policy per type, ``type_keys`` (K,) each type's
+    index in the protocol's grid: x's moves and any per-partner draw come from streams keyed by it
+    (:mod:`rp_torchrl.game.streams`), so a shard of the types gives exactly the whole run's rows.
+    With ``store``, returns the estimates (N, E, 2) used in each episode."""
+    device, K = types.device, len(types)
+    N = K * runs
+    type_idx = torch.arange(K, device=device).repeat_interleave(runs)
+    partner_keys = type_keys.to(device).repeat_interleave(runs) * runs + torch.arange(runs, device=device).repeat(K)
+    draw = None
+    if inference.observes:  # else its estimate ignores x: nothing to sample
+        draw = streamed_episodes(PartnerSampler(partner_policy, spec), type_idx, type_keys=type_keys, runs=runs,
+                                 seed=seed)
+    callback = None if on_episode is None else (lambda e, inferred: on_episode(e, inferred["x"]))
+    out = run_inference_pass({"x": inference}, rows=N, episodes=episodes, draw=draw,
+                             per_draw=_episodes_per_draw(episodes, N, sample_rows), true_theta=types[type_idx],
+                             partner_keys=partner_keys, device=device, on_episode=callback,
+                             with_posterior=with_posterior, store=store)
+    return out["x"][:, :episodes] if store else None
 
 
-def _inference_key(inference: TypeInference, spec: GameSpec, types, runs, episodes, seed, per_draw, device) -> tuple:
-    """Everything the inference pass depends on (and nothing about the policy)."""
+def _inference_key(inference: TypeInference, spec: GameSpec, types, runs, episodes, seed, streams, device) -> tuple:
+    """Everything the inference pass depends on (and nothing about the policy): the module, the game,
+    the protocol's partners, the seed and how their random streams are drawn."""
     return (type(inference).__qualname__, inference.extra_repr(), tuple(inference.state_dict().items()), spec.to_dict(),
-            types.cpu(), runs, episodes, seed, per_draw, torch.device(device).type)
+            types.cpu(), runs, episodes, seed, streams, torch.device(device).type)
 
 
 @torch.no_grad()
 def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: GameSpec, cfg: EvalConfig,
                  seed: int = 0, device="cpu", progress_bar: Callable[[int, str], object] | None = None,
-                 log: Callable[[dict, int], None] | None = None, sample_rows: int = 100_000,
+                 log: Callable[[dict, int], None] | None = None, sample_rows: int = 20_000,
                  cache_dir=None) -> ProtocolResults:
     """Run the protocol; ``log(curves_at_e, e)`` after each episode e.
 
     ``progress_bar(total, desc)`` makes a bar with ``update()`` (e.g. RunContext.progress_bar).
-    ``sample_rows`` bounds how many x episodes the exact mode samples at once (memory:
-    ``sample_rows * horizon * 2`` bytes). In the exact mode the inference pass does not depend
+    ``sample_rows`` bounds how many x episodes the exact mode samples at once (memory: their
+    uniforms, ``sample_rows * horizon * 8`` bytes, and the episodes, a quarter of that). In the exact mode the inference pass does not depend
     on the policy: for a policy that reads only theta_t it is computed once per (inference
     module, protocol, seed) and kept in ``cache_dir``, so the runs of a sweep share it.
     """
     check_compatible(cfg.mode, inference)
     start = time.perf_counter()
-    types = theta_grid(cfg.type_step, device=device)
+    # Everything per type is made for the whole grid and then sliced, so that a shard's rows are
+    # computed exactly as in the whole run (a batch-wide stopping rule cannot see other types).
+    grid = theta_grid(cfg.type_step, device=device)
+    type_keys = shard_type_index(cfg.shard_index, cfg.shard_count, len(grid)).to(device)  # (K,) grid indices
+    types = grid[type_keys]
     K, R, E, T = len(types), cfg.runs, cfg.episodes, spec.horizon
     N = K * R
     type_idx = torch.arange(K, device=device).repeat_interleave(R)  # row n = k * R + r
-    optimal = best_responses(types, spec)
-    mdps = gathering_mdp(types, spec)
-    optimal_G = episode_return(mdps, optimal.policy, T)
+    partner_policy = soft_bellman_policy(grid, spec).policy  # x's policy per type of the grid, (K_grid, C, A)
+    mdps = gathering_mdp(grid, spec, partner_policy).select(type_keys)
+    partner_policy = partner_policy[type_keys]
+    optimal_G = optimal_values(grid, spec, "G", cache_dir=cache_dir).to(device)[type_keys]  # G_k(pi*_k), (K,)
     totals = torch.full((N, E), float("nan"), dtype=torch.float64, device=device)  # NaN: not scored
     thetas = torch.empty(N, E, 2, dtype=torch.float64, device=device)
     curves = _CurveLogger(optimal_G, types, K, R, log)
@@ -187,10 +214,13 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
     if cfg.mode == "exact":
         # With a cache, a pool's whole (type, member) table of G is computed once and shared
         # (the posterior-aware policies build the same table for their regrets).
-        full = None if cache_dir is None else (lambda cands: cached_value_table(cands, types, spec, "G", cache_dir))
+        full = None if cache_dir is None else (
+            lambda cands: value_table(cands, grid, spec, "G", cache_dir=cache_dir)[type_keys.cpu()])
         returns = ExpectedReturns(mdps, T, full_table=full)
         last = {}
         reads_posterior = "theta_posterior" in policy.in_keys
+        pass_args = dict(partner_policy=partner_policy, types=types, type_keys=type_keys, runs=R, episodes=E, seed=seed,
+                         sample_rows=sample_rows)
         scored = torch.zeros(E, dtype=torch.bool)
         scored[torch.tensor(cfg.scored) - 1] = True
 
@@ -225,21 +255,14 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
                 if progress is not None:
                     progress.update(1)
 
-            _inference_pass(inference, spec, types, type_idx, E, seed, sample_rows, on_episode, reads_posterior)
+            _inference_pass(inference, spec, **pass_args, on_episode=on_episode, with_posterior=reads_posterior)
         else:
             def compute():
                 progress = bar(E, "test phase: inference (exact)")
-                out = torch.empty(N, E, 2, dtype=torch.float64, device=device)
+                tick = None if progress is None else (lambda e, inferred: progress.update(1))
+                return _inference_pass(inference, spec, **pass_args, on_episode=tick, store=True).cpu()
 
-                def collect(e, inferred):
-                    out[:, e] = inferred["theta_t"]
-                    if progress is not None:
-                        progress.update(1)
-
-                _inference_pass(inference, spec, types, type_idx, E, seed, sample_rows, collect)
-                return out.cpu()
-
-            key = _inference_key(inference, spec, types, R, E, seed, _episodes_per_draw(E, N, sample_rows), device)
+            key = _inference_key(inference, spec, types, R, E, seed, STREAMS, device)
             inferred_thetas = cached("inference_pass", key, compute, cache_dir).to(device)
             progress = bar(E, "test phase: returns (exact)")
             for e in range(E):
@@ -265,7 +288,8 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
                 progress.update(1)
 
     return ProtocolResults(types=types.cpu(), totals=totals.reshape(K, R, E).cpu(), thetas=thetas.reshape(K, R, E, 2).cpu(),
-                           optimal=optimal_G.cpu(), mode=cfg.mode, wall_time=time.perf_counter() - start)
+                           optimal=optimal_G.cpu(), mode=cfg.mode, wall_time=time.perf_counter() - start,
+                           type_index=type_keys.cpu(), grid_size=len(grid), shard=cfg.shard)
 
 
 class _CurveLogger:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import io
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,6 +28,17 @@ class ProtocolResults:
     mode: str = "exact"
     wall_time: float = float("nan")
     meta: dict = field(default_factory=dict)
+    # Where these types sit in the protocol's whole grid (eval.shard runs a slice of it): index of
+    # each row in the grid (K,), the grid's size, and the shard "I/N" (None: the whole grid).
+    type_index: torch.Tensor | None = None
+    grid_size: int | None = None
+    shard: str | None = None
+
+    def __post_init__(self):
+        if self.type_index is None:
+            self.type_index = torch.arange(self.totals.shape[0])
+        if self.grid_size is None:
+            self.grid_size = int(self.totals.shape[0])
 
     @property
     def episodes(self) -> int:
@@ -84,16 +97,71 @@ class ProtocolResults:
         }
 
     def save(self, folder: str | Path) -> None:
+        """results.npz and summary.json, each written atomically (a crash leaves the old file or the new one)."""
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(folder / "results.npz", types=self.types.numpy(), totals=self.totals.numpy().astype(np.float32),
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, types=self.types.numpy(), totals=self.totals.numpy().astype(np.float32),
                             thetas=self.thetas.numpy().astype(np.float32), optimal=self.optimal.numpy(),
-                            mode=np.array(self.mode), wall_time=np.array(self.wall_time))
-        (folder / "summary.json").write_text(json.dumps(self.summary(), indent=2))
+                            mode=np.array(self.mode), wall_time=np.array(self.wall_time),
+                            type_index=self.type_index.numpy().astype(np.int64), grid_size=np.array(self.grid_size),
+                            shard=np.array(self.shard or ""))
+        atomic_write_bytes(folder / "results.npz", buffer.getvalue())
+        atomic_write_bytes(folder / "summary.json", json.dumps(self.summary(), indent=2).encode())
 
     @classmethod
     def load(cls, folder: str | Path) -> "ProtocolResults":
         data = np.load(Path(folder) / "results.npz")
         return cls(types=torch.from_numpy(data["types"]), totals=torch.from_numpy(data["totals"]).double(),
                    thetas=torch.from_numpy(data["thetas"]).double(), optimal=torch.from_numpy(data["optimal"]),
-                   mode=str(data["mode"]), wall_time=float(data["wall_time"]))
+                   mode=str(data["mode"]), wall_time=float(data["wall_time"]),
+                   type_index=torch.from_numpy(data["type_index"]) if "type_index" in data else None,
+                   grid_size=int(data["grid_size"]) if "grid_size" in data else None,
+                   shard=(str(data["shard"]) or None) if "shard" in data else None)
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder, flushed to disk, then
+    renamed over ``path``: a reader (or a crash) sees the old file or the new one, never half of one."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def merge_shards(parts: list[ProtocolResults]) -> tuple[ProtocolResults, list[str]]:
+    """One result from the shards of one protocol (``eval.shard``), rows in grid order, and the
+    shards that are missing ("I/N"). Rows of shards found twice must agree (the same run twice);
+    the merged result of every shard equals the unsharded run's."""
+    if not parts:
+        raise ValueError("merge_shards needs at least one result")
+    sizes = {p.grid_size for p in parts}
+    counts = {int(p.shard.split("/")[1]) if p.shard else 1 for p in parts}
+    if len(sizes) > 1 or len(counts) > 1:
+        raise ValueError(f"the shards do not come from one protocol: grid sizes {sorted(sizes)}, "
+                         f"shard counts {sorted(counts)}")
+    n_shards = counts.pop()
+    index = torch.cat([p.type_index for p in parts])
+    order = torch.argsort(index, stable=True)
+    index = index[order]
+    keep = torch.ones_like(index, dtype=torch.bool)
+    keep[1:] = index[1:] != index[:-1]  # a shard found twice: keep one copy of its rows
+    rows = order[keep]
+
+    def cat(name: str) -> torch.Tensor:
+        return torch.cat([getattr(p, name) for p in parts])[rows]
+
+    present = {p.shard for p in parts}
+    missing = [f"{i}/{n_shards}" for i in range(1, n_shards + 1) if f"{i}/{n_shards}" not in present]
+    merged = ProtocolResults(types=cat("types"), totals=cat("totals"), thetas=cat("thetas"), optimal=cat("optimal"),
+                             mode=parts[0].mode, wall_time=float(sum(p.wall_time for p in parts)),
+                             meta=dict(parts[0].meta), type_index=index[keep], grid_size=sizes.pop(),
+                             shard=None if not missing else f"{len(present)} of {n_shards} shards")
+    return merged, missing
