@@ -17,13 +17,15 @@ from omegaconf import DictConfig
 
 from rp_torchrl.algos import check_policy
 from rp_torchrl.evaluation import check_compatible, run_protocol
-from rp_torchrl.run import check_config, make_context, save_outputs
+from rp_torchrl.run import check_config, finished_run, make_context, save_outputs
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig) -> dict:
     # Every component is built (and checked) before any work starts.
     check_config(cfg)
+    if (done := finished_run(cfg)) is not None:  # a sweep run again: keep the jobs that finished
+        return done
     spec = instantiate(cfg.env)
     # (_partial_: Hydra would turn the spec into a config if passed through instantiate itself)
     inference = instantiate(cfg.inference, _partial_=True)(spec=spec)
@@ -41,7 +43,8 @@ def main(cfg: DictConfig) -> dict:
     # Test phase: for each theta_test, run and episode e: theta_e <- INFERENCE(O), act with psi(., theta_e)
     results = run_protocol(psi, inference.to(ctx.device), spec, protocol, seed=cfg.seed, device=ctx.device,
                            progress_bar=ctx.progress_bar, log=ctx.log, cache_dir=ctx.cache_dir)
-    summary = save_outputs(ctx, cfg.algo.name, results, {"algo": cfg.algo.name, "train_time_s": round(train_time, 2)})
+    summary = save_outputs(ctx, cfg.algo.name, results, {"algo": cfg.algo.name, "seed": cfg.seed,
+                                                         "train_time_s": round(train_time, 2)}, cfg)
     ctx.close()
     return summary
 

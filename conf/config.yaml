@@ -19,6 +19,7 @@ defaults:
 seed: 0
 device: cpu          # cpu | cuda
 progress: true       # progress bars (stderr)
+rerun: false         # false: a run folder that already holds a finished run of this config is kept as it is
 threads: null        # torch CPU threads (null: torch's default). On a busy machine 1 is far faster:
                      # the small batched ops spin against other jobs.
 # Tables reused by every run of a sweep (best responses, J/G regret tables) live here.

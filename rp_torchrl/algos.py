@@ -7,6 +7,7 @@ Each function builds agent y's adaptive policy psi for ``train.py``; configs sel
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 from .game.spec import GameSpec, grid_points_per_side
 from .policies.baselines import BestResponsePolicy, fixed_policy
@@ -90,6 +91,11 @@ def adaptdqn(target: str = "qstar", checkpoint: str | None = None, resume: bool 
     from .policies.dqn import AdaptDQNPolicy
     from .policies.dqn_training import AdaptDQNTrainer
 
+    if resume and checkpoint is None:
+        raise ValueError("algo.train.resume=true needs a checkpoint to resume from: give "
+                         "algo.train.checkpoint=<run folder>/checkpoint.pt (nothing to resume otherwise)")
+    if checkpoint is not None and not Path(checkpoint).is_file():
+        raise ValueError(f"algo.train.checkpoint must be an existing checkpoint file; got {checkpoint!r}")
     if checkpoint is not None and not resume:
         log.info("AdaptDQN: evaluating the network of %s (no training)", checkpoint)
         return AdaptDQNPolicy.from_checkpoint(checkpoint, spec, device=ctx.device)

@@ -13,7 +13,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from .evaluation.figures import save_run_figures
-from .evaluation.results import ProtocolResults
+from .evaluation.results import ProtocolResults, atomic_write_bytes
 
 log = logging.getLogger("rp_torchrl")
 
@@ -57,9 +57,10 @@ class RunContext:
     def close(self) -> None:
         for bar in self._bars:
             bar.close()
-        if self.logger is not None and hasattr(self.logger, "experiment"):
-            self.logger.experiment.flush()
-            self.logger.experiment.close()
+        experiment = getattr(self.logger, "experiment", None)
+        for method in ("flush", "close"):  # TensorBoard's writer has both; TorchRL's CSV experiment neither
+            if hasattr(experiment, method):
+                getattr(experiment, method)()
 
 
 def flat_hparams(cfg: DictConfig) -> dict[str, Any]:
@@ -78,19 +79,63 @@ def flat_hparams(cfg: DictConfig) -> dict[str, Any]:
     return out
 
 
-def save_outputs(ctx: RunContext, name: str, results: ProtocolResults, extra: dict | None = None) -> dict:
-    """results.npz, summary.json, PNG figures (also sent to TensorBoard as images)."""
+RUN_CONFIG = "run_config.yaml"  # the resolved config of a finished run, written last
+RESULT_NEUTRAL = ("progress", "threads", "rerun")  # config keys that change no result
+
+
+def resolved_config(cfg: DictConfig) -> str:
+    """The run's config with every interpolation resolved (``cache_dir`` included), as YAML."""
+    return OmegaConf.to_yaml(cfg, resolve=True)
+
+
+def finished_run(cfg: DictConfig) -> dict | None:
+    """The summary of a run that already finished in this run folder with the same resolved config,
+    else None. Running a killed sweep again (same ``hydra.sweep.dir``) thus redoes only the jobs
+    that did not finish; ``rerun=true`` runs them all again."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if cfg.get("rerun", False):
+        return None
+    folder = Path(HydraConfig.get().runtime.output_dir)
+    done = [folder / name for name in (RUN_CONFIG, "results.npz", "summary.json")]
+    if not all(p.is_file() for p in done):
+        return None
+    try:
+        saved = OmegaConf.create(done[0].read_text())
+    except Exception:  # unreadable: not a finished run of ours
+        return None
+    # what does not change a result: progress bars, threads, this flag
+    same = {k: v for k, v in OmegaConf.to_container(saved).items() if k not in RESULT_NEUTRAL}
+    if same != {k: v for k, v in OmegaConf.to_container(cfg, resolve=True).items() if k not in RESULT_NEUTRAL}:
+        return None
+    try:
+        summary = json.loads(done[2].read_text())
+        ProtocolResults.load(folder)
+    except Exception as error:  # a half-written or damaged result: run again
+        log.warning("the earlier result in %s cannot be read (%s): running again", folder, error)
+        return None
+    log.info("%s finished earlier with this config: kept as it is (rerun=true runs it again)", folder)
+    return summary
+
+
+def save_outputs(ctx: RunContext, name: str, results: ProtocolResults, extra: dict | None = None,
+                 cfg: DictConfig | None = None) -> dict:
+    """results.npz, summary.json, PNG figures (also sent to TensorBoard as images), then the resolved
+    config (``run_config.yaml``, last: its presence marks a finished run)."""
     if extra:
         results.meta.update(extra)
     results.save(ctx.output_dir)
     figures = save_run_figures(results, ctx.output_dir / "figures", name)
-    if ctx.logger is not None and hasattr(ctx.logger, "experiment"):
+    # TensorBoard takes the figures as images; loggers without images (CSV) keep the PNG files only
+    if ctx.logger is not None and hasattr(getattr(ctx.logger, "experiment", None), "add_image"):
         import matplotlib.image as mpimg
 
         for key, path in figures.items():
             image = mpimg.imread(path)[..., :3]
             ctx.logger.experiment.add_image(f"figures/{key}", image, dataformats="HWC")
     summary = json.loads((ctx.output_dir / "summary.json").read_text())
+    if cfg is not None:
+        atomic_write_bytes(ctx.output_dir / RUN_CONFIG, resolved_config(cfg).encode())
     log.info("summary: %s", json.dumps(summary["at_episode"], indent=None))
     return summary
 

@@ -226,7 +226,9 @@ def test_a_two_job_sweep_runs_through_the_launcher(tmp_path, launcher):
 # ------------------------------------------------------------------ exact == rollout
 def _agree(policy, seed_exact=0, seed_rollout=1):
     spec = GameSpec()
-    cfg = dict(type_step=1.0, runs=24, episodes=3)
+    # 64 runs a type: the totals of an untrained network are heavy-tailed (rare collisions), and with
+    # fewer runs the largest of 27 z-scores leaves the normal range for some seeds of a correct env
+    cfg = dict(type_step=1.0, runs=64, episodes=3)
     exact = run_protocol(policy, MCEIRLInference(spec, eta=0.01), spec, EvalConfig(**cfg, mode="exact"), seed=seed_exact)
     rollout = run_protocol(policy, MCEIRLInference(spec, eta=0.01), spec, EvalConfig(**cfg, mode="rollout"), seed=seed_rollout)
     # per type and episode: run-means of the two modes, with their standard errors
@@ -284,3 +286,28 @@ def test_adaptdqn_trains_saves_a_checkpoint_and_evaluates_it_again(tmp_path):
     a, b = (np.load(tmp_path / x / "run" / "results.npz") for x in ("a", "b"))
     assert np.array_equal(a["totals"], b["totals"]) and np.array_equal(a["thetas"], b["thetas"])
     assert not (tmp_path / "b" / "run" / "checkpoint.pt").exists()  # nothing was trained
+
+
+def test_logger_csv_writes_its_scalars_and_the_run_succeeds(tmp_path):
+    proc = train(tmp_path, "algo=adaptpool_1", "logger=csv", *TINY)
+    assert proc.returncode == 0
+    assert list((tmp_path / "run").rglob("regret_worst.csv")) and (tmp_path / "run" / "results.npz").is_file()
+
+
+def test_a_finished_run_is_kept_when_run_again_and_rerun_redoes_it(tmp_path):
+    """Running a sweep again into its folder redoes only the jobs that did not finish: a run folder
+    that holds a finished run of the same config is kept as it is; rerun=true runs it again; another
+    config runs again."""
+    args = ("algo=adaptpool_1", "logger=none", *TINY)
+    train(tmp_path, *args)
+    results = tmp_path / "run" / "results.npz"
+    stamp = results.stat().st_mtime_ns
+    proc = train(tmp_path, *args)
+    assert "finished earlier with this config" in proc.stderr + proc.stdout and results.stat().st_mtime_ns == stamp
+    train(tmp_path, *args, "rerun=true")
+    assert results.stat().st_mtime_ns != stamp
+    stamp = results.stat().st_mtime_ns
+    train(tmp_path, *args, "seed=3")
+    assert results.stat().st_mtime_ns != stamp
+    saved = (tmp_path / "run" / "run_config.yaml").read_text()
+    assert "cache_dir: " + str(tmp_path / "cache") in saved and "${" not in saved  # resolved
