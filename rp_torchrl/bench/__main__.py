@@ -19,7 +19,9 @@ import torch
 from .core import BenchContext, Figure, machine_info
 
 # Section modules, run in this order; each has figures(ctx) -> list[Figure].
-SECTIONS = ("tables", "env", "inference", "protocol")
+SECTIONS = ("tables", "env", "inference", "protocol", "dqn")
+# Run only when named with --only: the whole paper sweep takes minutes, not seconds.
+ON_REQUEST = ("sweep",)
 
 
 def _format(value: float | None, unit: str = "") -> str:
@@ -60,8 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="cpu", help="cpu | cuda (default cpu)")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads (default: all cores, at most 2: the bench picks)")
-    parser.add_argument("--only", nargs="+", default=(), choices=SECTIONS, metavar="SECTION",
-                        help=f"run only these sections: {', '.join(SECTIONS)}")
+    parser.add_argument("--only", nargs="+", default=(), choices=SECTIONS + ON_REQUEST, metavar="SECTION",
+                        help=f"run only these sections: {', '.join(SECTIONS + ON_REQUEST)} (sweep: the README's "
+                             "whole paper sweep from an empty cache, each part timed; only when named)")
     args = parser.parse_args(argv)
 
     kind = args.device.split(":")[0]
