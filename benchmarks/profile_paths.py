@@ -112,8 +112,7 @@ def dqn():
     """AdaptDQN training, paper mode, 8 batches of the default config."""
     from rp_torchrl.policies.dqn_training import AdaptDQNTrainer
 
-    trainer = AdaptDQNTrainer(total_frames=8 * 1024 * 25, use_cache=False)
-    return trainer.train
+    return lambda: AdaptDQNTrainer(total_frames=8 * 1024 * 25, use_cache=False).train()  # a fresh trainer each call
 
 
 PATHS = {"mce": mce, "bayes": bayes, "sampler": sampler, "g_table": g_table, "j_table": j_table, "env": env,

@@ -12,7 +12,8 @@ from rp_torchrl.envs import GatheringEnv, GridTheta, ThetaTransform, UniformThet
 from rp_torchrl.game import GameSpec, theta_grid
 from rp_torchrl.inference import OracleInference
 from rp_torchrl.policies import AdaptDQNPolicy, AdaptDQNTrainer, make_q_network
-from rp_torchrl.policies.dqn_training import grid_index, grid_q_star
+from rp_torchrl.policies.dqn import q_values_from_cells
+from rp_torchrl.policies.dqn_training import FusedAdamStep, RegressionStep, grid_index, grid_q_star, make_adam
 
 SPEC = GameSpec()
 
@@ -86,6 +87,23 @@ def test_action_table_agrees_with_the_network_forward():
     assert torch.equal(table[clear], out["action"].reshape(N, S)[clear])
 
 
+def test_action_table_blocks_and_repeated_types_change_nothing():
+    torch.manual_seed(6)
+    net = make_q_network(SPEC)
+    theta = UniformTheta()(13, torch.Generator().manual_seed(1)).to(torch.float64)
+    theta = torch.cat([theta, theta[:4]])  # repeated types are computed once and copied
+    default = AdaptDQNPolicy(net, SPEC)
+    assert default.table_chunk == 4096 // SPEC.num_states
+    q = default.q_values(theta)
+    table = default.action_table(theta)
+    assert torch.equal(table, q.argmax(-1)) and torch.equal(table[13:], table[:4])
+    for chunk in (1, 5, 64):
+        other = AdaptDQNPolicy(net, SPEC, table_chunk=chunk)
+        torch.testing.assert_close(other.q_values(theta), q, rtol=1e-6, atol=1e-6)
+        values = other.q_values(theta)
+        assert torch.equal(other.action_table(theta), values.argmax(-1))
+
+
 def test_forward_reads_observation_aug_or_builds_it_from_the_cells():
     torch.manual_seed(0)
     policy = AdaptDQNPolicy(make_q_network(SPEC), SPEC)
@@ -123,7 +141,87 @@ def test_policy_runs_in_env_rollout_behind_theta_transform_with_batch_64():
     assert (table.gather(1, s) == action).float().mean() > 0.99
 
 
+def test_q_values_from_cells_equal_the_network_on_one_hot_inputs():
+    torch.manual_seed(1)
+    net = make_q_network(SPEC)
+    C, B = SPEC.num_cells, 300
+    x, y = torch.randint(C, (B,)), torch.randint(C, (B,))
+    theta = 2 * torch.rand(B, 2) - 1
+    obs = torch.cat([nn.functional.one_hot(x, C).float(), nn.functional.one_hot(y, C).float(), theta], -1)
+    expected = net(obs)
+    got = q_values_from_cells(net, x, y, theta)
+    assert got.shape == (B, 5)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+    # differentiable in the same parameters: the gradients agree too
+    grads_cells = torch.autograd.grad(got.square().sum(), list(net.parameters()))
+    grads_onehot = torch.autograd.grad(expected.square().sum(), list(net.parameters()))
+    for a, b in zip(grads_cells, grads_onehot):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+
+
 # ---------------------------------------------------------------------- training
+def regression_minibatch(B=257, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    C = SPEC.num_cells
+    x, y = torch.randint(C, (B,), generator=g), torch.randint(C, (B,), generator=g)
+    theta = theta_grid(0.25).float()[torch.randint(81, (B,), generator=g)]
+    target = 0.1 * torch.randn(B, 5, generator=g)
+    obs = torch.cat([nn.functional.one_hot(x, C).float(), nn.functional.one_hot(y, C).float(), theta], -1)
+    return torch.stack([x, C + y], -1), theta, target, obs
+
+
+def test_regression_step_gradients_equal_autograd_on_the_one_hot_inputs():
+    torch.manual_seed(2)
+    net = make_q_network(SPEC)
+    cells, theta, target, obs = regression_minibatch()
+    step = RegressionStep(net, make_adam(net.parameters(), 1e-3))
+    loss, grads = step.gradients(cells, theta, target)
+    expected_loss = (net(obs) - target).pow(2).mean()
+    expected = torch.autograd.grad(expected_loss, list(net.parameters()))
+    torch.testing.assert_close(loss, expected_loss.detach(), rtol=1e-5, atol=1e-7)
+    assert [g.shape for g in grads] == [p.shape for p in net.parameters()]
+    for g, e in zip(grads, expected):
+        torch.testing.assert_close(g, e, rtol=1e-4, atol=1e-7)
+
+
+def test_regression_step_is_adam_on_the_autograd_loss():
+    """Five steps of RegressionStep move the network as five steps of Adam on autograd's gradients."""
+    torch.manual_seed(4)
+    net = make_q_network(SPEC)
+    ref = make_q_network(SPEC)
+    ref.load_state_dict(net.state_dict())
+    step = RegressionStep(net, make_adam(net.parameters(), 1e-2))
+    ref_opt = torch.optim.Adam(ref.parameters(), lr=1e-2)
+    for i in range(5):
+        cells, theta, target, obs = regression_minibatch(seed=i)
+        step(cells, theta, target)
+        ref_opt.zero_grad()
+        (ref(obs) - target).pow(2).mean().backward()
+        ref_opt.step()
+    for p, r in zip(net.parameters(), ref.parameters()):
+        torch.testing.assert_close(p, r, rtol=1e-4, atol=1e-6)
+
+
+def test_fused_adam_step_is_bit_identical_to_the_optimizer_step():
+    torch.manual_seed(5)
+    a, b = make_q_network(SPEC), make_q_network(SPEC)
+    b.load_state_dict(a.state_dict())
+    opt_a, opt_b = make_adam(a.parameters(), 1e-2), make_adam(b.parameters(), 1e-2)
+    direct = FusedAdamStep(opt_b)
+    for i in range(4):
+        grads = [torch.randn_like(p) for p in a.parameters()]
+        for p, g in zip(a.parameters(), grads):
+            p.grad = g.clone()
+        opt_a.step()
+        direct([g.clone() for g in grads])
+        for group in (opt_a.param_groups[0], opt_b.param_groups[0]):
+            group["lr"] *= 0.5  # as the scheduler does: read at every step
+    assert direct._state is not None  # the direct kernel ran (after Adam's own first step)
+    assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
+    state_a, state_b = opt_a.state_dict()["state"], opt_b.state_dict()["state"]
+    assert all(torch.equal(state_a[k][n], state_b[k][n]) for k in state_a for n in state_a[k])
+
+
 def test_unknown_training_mode_raises_naming_the_allowed_ones(q_cache):
     with pytest.raises(ValueError, match=r"target must be one of \('qstar', 'td'\); got 'sarsa'"):
         AdaptDQNTrainer(target="sarsa", cache_dir=q_cache)

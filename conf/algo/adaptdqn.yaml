@@ -6,13 +6,13 @@
 name: adaptdqn
 train:
   _target_: rp_torchrl.algos.adaptdqn
-  target: qstar             # qstar (the paper: regress the 5 outputs on Q*_theta_iter) | td (DQNLoss, replay, target net)
+  target: qstar             # qstar (the paper: regress the 5 outputs on Q*_theta_iter) | td (DQNLoss, replay, target)
   checkpoint: null          # a checkpoint.pt of an earlier run: evaluated as is, or resumed with resume=true
   resume: false
-  total_frames: 16000000    # env steps of the budget (about 4 minutes of training here)
+  total_frames: 12000000    # env steps of the budget (468 batches; about 2 minutes of training here, docs/policies.md)
   num_envs: 1024            # instances of the batched GatheringEnv, each with its own theta_iter
   steps_per_batch: 25
-  updates_per_batch: 192    # Adam steps after each collected batch
+  updates_per_batch: 256    # Adam steps after each collected batch (119,808 in all)
   minibatch_size: 1024
   lr: 0.01                  # cosine from lr to lr_final over training
   lr_final: 1.0e-05

@@ -31,6 +31,7 @@ from .base import TypeConditionedPolicy
 HIDDEN_SIZES: tuple[int, ...] = (64, 32, 16)  # SPEC.md
 NEGATIVE_SLOPE = 0.1  # SPEC.md: LeakyReLU(0.1)
 CHECKPOINT_FORMAT = "rp_torchrl.adapt_dqn/1"
+TABLE_ROWS = 4096  # (type, state) rows per block of action_table: the block's activations fit a core's L2 cache
 
 
 def observation_size(spec: GameSpec) -> int:
@@ -38,7 +39,8 @@ def observation_size(spec: GameSpec) -> int:
     return 2 * spec.num_cells + 2
 
 
-def architecture(spec: GameSpec | None = None, hidden_sizes=HIDDEN_SIZES, negative_slope: float = NEGATIVE_SLOPE) -> dict[str, Any]:
+def architecture(spec: GameSpec | None = None, hidden_sizes=HIDDEN_SIZES,
+                 negative_slope: float = NEGATIVE_SLOPE) -> dict[str, Any]:
     """The description of the network stored in a checkpoint and compared when one is loaded."""
     spec = spec if spec is not None else GameSpec()
     return {
@@ -79,6 +81,37 @@ def network_architecture(q_network: nn.Module) -> dict[str, Any]:
     }
 
 
+def first_layer_from_cells(layer: nn.Linear, x_cell: torch.Tensor, y_cell: torch.Tensor,
+                           theta: torch.Tensor) -> torch.Tensor:
+    """The first layer's output on one-hot(x), one-hot(y), theta without building the one-hot inputs, (B, H).
+
+    ``W @ [onehot(x), onehot(y), theta] + b = W[:, x] + W[:, C + y] + W[:, 2C:] @ theta + b``: two
+    row gathers of ``W^T`` and a (B, 2) x (2, H) product instead of a (B, 52) x (52, H) one; under
+    autograd the weight's gradient is an index_add instead of an (H, B) x (B, 52) product.
+    ``x_cell``, ``y_cell``: (B,) int64; ``theta``: (B, 2) in the layer's dtype.
+    """
+    W, b = layer.weight, layer.bias  # (H, 2C + 2), (H,)
+    C = (W.shape[1] - theta.shape[-1]) // 2
+    cell_rows = W[:, :2 * C].t().contiguous()  # (2C, H): rows x and C + y are the one-hot columns
+    h = torch.addmm(b, theta, W[:, 2 * C:].t())
+    return h + cell_rows.index_select(0, x_cell) + cell_rows.index_select(0, C + y_cell)
+
+
+def q_values_from_cells(q_network: nn.Module, x_cell: torch.Tensor, y_cell: torch.Tensor,
+                        theta: torch.Tensor) -> torch.Tensor:
+    """``q_network(observation_aug)`` computed from the cells and theta, (B, 5): equal to float32 round-off.
+
+    The first layer runs through :func:`first_layer_from_cells` (the one-hot inputs are never
+    built), the other layers are the network's own modules, so the result is differentiable in
+    the same parameters and a checkpoint or :class:`AdaptDQNPolicy` sees no difference.
+    """
+    layers = list(q_network.children())
+    h = first_layer_from_cells(layers[0], x_cell, y_cell, theta)
+    for layer in layers[1:]:
+        h = layer(h)
+    return h
+
+
 def action_spec(spec: GameSpec | None = None, device=None) -> Categorical:
     """The unbatched action spec of agent y (5 actions), as QValueActor and EGreedyModule want it."""
     return Categorical(NUM_ACTIONS, shape=(), dtype=torch.long, device=device)
@@ -110,7 +143,7 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
     """
 
     def __init__(self, q_network: nn.Module, spec: GameSpec | None = None, observation_key: str = "observation_aug",
-                 table_chunk: int = 128, **keys):
+                 table_chunk: int | None = None, **keys):
         super().__init__(spec, **keys)
         arch = network_architecture(q_network)
         if arch["in_features"] != observation_size(self.spec) or arch["out_features"] != NUM_ACTIONS:
@@ -118,7 +151,10 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
                              f"got {arch['in_features']} -> {arch['out_features']}")
         self.q_network = q_network
         self.observation_key = observation_key
-        self.table_chunk = table_chunk  # types per block in action_table: (chunk * S, 64) floats at a time
+        # types per block in action_table / q_values: (chunk * S, 64) floats at a time, about TABLE_ROWS rows
+        self.table_chunk = int(table_chunk) if table_chunk is not None else max(1, TABLE_ROWS // self.spec.num_states)
+        if self.table_chunk < 1:
+            raise ValueError(f"table_chunk must be >= 1; got {table_chunk!r}")
         # The greedy step is TorchRL's own: argmax of "action_value" (first maximum), "chosen_action_value".
         self.greedy = QValueModule(spec=action_spec(), action_value_key="action_value",
                                    out_keys=[self.action_key, "action_value", "chosen_action_value"])
@@ -140,7 +176,8 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get(self.observation_key, None)
         if obs is None:
-            obs = self.augmented_observation(tensordict.get("x_cell"), tensordict.get("y_cell"), tensordict.get(self.theta_key))
+            obs = self.augmented_observation(tensordict.get("x_cell"), tensordict.get("y_cell"),
+                                             tensordict.get(self.theta_key))
         w = self.q_network[0].weight
         values = self.q_network(obs.to(device=w.device, dtype=w.dtype))
         tensordict.set("action_value", values)
@@ -153,11 +190,22 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
         The first layer acts on one-hot inputs, so its pre-activation at (x, y, theta) is
         ``W[:, x] + W[:, C + y] + W[:, 2C:] @ theta + b``: a (S, H) table of the cell part, shared
         by all types, plus one (H,) vector per type, instead of an (N * S, 52) x (52, H) product.
-        The remaining layers run on blocks of ``table_chunk`` types, activations in place.
         """
-        return torch.cat(list(self._q_value_blocks(theta)), 0)
+        theta = theta.reshape(-1, 2)
+        out = torch.empty(len(theta), self.spec.num_states, NUM_ACTIONS, device=self.device,
+                          dtype=self.q_network[0].weight.dtype)
+        self._value_blocks(theta, lambda lo, values: out[lo:lo + len(values)].copy_(values))
+        return out
 
-    def _q_value_blocks(self, theta: torch.Tensor):
+    def _value_blocks(self, theta: torch.Tensor, consume) -> None:
+        """Run the network on every (type, state) pair, ``table_chunk`` types at a time, and hand each
+        block's values, (k, S, 5), to ``consume(first_type_index, values)``.
+
+        Why blocks: the activations of a block, ``(table_chunk * S, 64)`` floats and the smaller
+        ones after, stay in the core's cache (about 4096 rows by default), and the buffers are
+        allocated once; with large blocks the same arithmetic ran several times slower, bound by
+        memory. The values handed on are overwritten by the next block.
+        """
         C, S = self.spec.num_cells, self.spec.num_states
         layers = list(self.q_network.children())
         first = layers[0]
@@ -166,24 +214,33 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
         # cells[x * C + y] = W[:, x] + W[:, C + y] + b
         cells = (W[:, :C].T[:, None, :] + W[:, C:2 * C].T[None, :, :] + b).reshape(S, -1)
         type_part = theta @ W[:, 2 * C:].T  # (N, H)
-        for lo in range(0, len(theta), self.table_chunk):
-            h = (cells[None] + type_part[lo:lo + self.table_chunk, None, :]).reshape(-1, W.shape[0])
+        n = max(1, min(self.table_chunk, len(theta)))
+        first_out = torch.empty(n, S, W.shape[0], device=W.device, dtype=W.dtype)
+        buffers = [torch.empty(n * S, m.out_features, device=W.device, dtype=W.dtype)
+                   for m in layers[1:] if isinstance(m, nn.Linear)]
+        for lo in range(0, len(theta), n):
+            k = min(n, len(theta) - lo)
+            h = torch.add(cells[None], type_part[lo:lo + k, None, :], out=first_out[:k]).view(k * S, -1)
+            linear = 0
             for layer in layers[1:]:
                 if isinstance(layer, nn.LeakyReLU):
                     h = nn.functional.leaky_relu_(h, layer.negative_slope)
                 else:
-                    h = layer(h)
-            yield h.reshape(-1, S, h.shape[-1])
+                    h = torch.addmm(layer.bias, h, layer.weight.T, out=buffers[linear][:k * S])
+                    linear += 1
+            consume(lo, h.view(k, S, -1))
 
     @torch.no_grad()
     def action_table(self, theta: torch.Tensor) -> torch.Tensor:
         """Greedy action at every joint state for each type, (N, S) int64 (lowest index among exact ties).
 
-        Repeated types are computed once (an evaluator's estimates often coincide).
+        Repeated types are computed once (an evaluator's estimates often coincide); the argmax of
+        each block's values goes straight into the table.
         """
         theta = theta.reshape(-1, 2)
         unique, inverse = torch.unique(theta, dim=0, return_inverse=True)
-        table = torch.cat([q.argmax(-1) for q in self._q_value_blocks(unique)], 0)
+        table = torch.empty(len(unique), self.spec.num_states, dtype=torch.long, device=self.device)
+        self._value_blocks(unique, lambda lo, values: torch.argmax(values, -1, out=table[lo:lo + len(values)]))
         return table[inverse.to(table.device)]
 
     def actions(self, state: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
@@ -199,7 +256,8 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
         """The greedy policy of the network saved in a checkpoint of :class:`AdaptDQNTrainer`."""
         ckpt = load_checkpoint_file(path, device)
         spec = spec if spec is not None else GameSpec(**ckpt["game"]) if "game" in ckpt else GameSpec()
-        q_network = make_q_network(spec, ckpt["architecture"]["hidden_sizes"], ckpt["architecture"]["negative_slope"], device)
+        arch = ckpt["architecture"]
+        q_network = make_q_network(spec, arch["hidden_sizes"], arch["negative_slope"], device)
         check_architecture(ckpt["architecture"], architecture(spec, ckpt["architecture"]["hidden_sizes"],
                                                               ckpt["architecture"]["negative_slope"]))
         q_network.load_state_dict(ckpt["q_network"])

@@ -26,6 +26,7 @@ from typing import Any, Callable
 
 import torch
 from tensordict import TensorDictBase
+from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import TransformedEnv
@@ -47,7 +48,7 @@ ProgressFn = Callable[[int, int], None]
 def grid_q_star(step: float, spec: GameSpec, cache_dir: str | Path | None = None) -> torch.Tensor:
     """Q*_theta(s, a) for every theta of the grid Theta_step, (K, S, A) float64, cached under ``cache_dir``."""
     points = theta_grid(step, name="train_grid_step")
-    return cached("best_response_q", (spec.to_dict(), points), lambda: best_responses(points, spec).q, cache_dir)
+    return best_responses(points, spec, cache_dir=cache_dir).q
 
 
 def grid_index(theta: torch.Tensor, step: float) -> torch.Tensor:
@@ -55,6 +56,138 @@ def grid_index(theta: torch.Tensor, step: float) -> torch.Tensor:
     n = grid_points_per_side(step, "train_grid_step")
     ij = torch.round((theta.to(torch.float64) + 1.0) / step).long().clamp(0, n - 1)
     return ij[..., 0] * n + ij[..., 1]
+
+
+def make_adam(params, lr: float) -> torch.optim.Adam:
+    """Adam for the network: the fused kernel where torch has one for the device (CPU and CUDA), same math.
+
+    The default single-tensor Adam runs about ten small ops per parameter tensor; the fused one
+    updates all of them in one call.
+    """
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except RuntimeError:  # a device without a fused Adam kernel
+        return torch.optim.Adam(params, lr=lr)
+
+
+class FusedAdamStep:
+    """``optimizer.step()`` of a ``torch.optim.Adam`` with the gradients passed in, through torch's fused kernel.
+
+    Why: with a network this small, ``Adam.step``'s Python bookkeeping (grouping the tensors by
+    device, reading the state, decorators) costs several times its one fused kernel. This calls
+    that kernel (``torch._fused_adam_``, what ``Adam(fused=True).step()`` calls) on the
+    optimizer's own state tensors, so the result is bit-identical to ``optimizer.step()`` with
+    ``fused=True``, and ``optimizer.state_dict()``, the lr scheduler and checkpoints are unchanged.
+    Where that is not possible (several param groups, amsgrad, decoupled weight decay, no fused
+    kernel) it sets ``.grad`` and calls ``optimizer.step()``; so it does for the first step, which
+    creates Adam's state.
+
+    It binds to the state tensors at its first direct step: make a new one after
+    ``optimizer.load_state_dict`` (the trainer makes one per :meth:`AdaptDQNTrainer.train`).
+    """
+
+    def __init__(self, optimizer: torch.optim.Adam):
+        self.optimizer = optimizer
+        group = optimizer.param_groups[0]
+        self.supported = (len(optimizer.param_groups) == 1 and hasattr(torch, "_fused_adam_")
+                          and not (group.get("amsgrad") or group.get("differentiable")
+                                   or group.get("decoupled_weight_decay") or isinstance(group["lr"], torch.Tensor))
+                          and all(p.device.type in ("cpu", "cuda") and p.dtype in (torch.float32, torch.float64)
+                                  for p in group["params"]))
+        self._state: tuple[list[torch.Tensor], ...] | None = None  # steps, exp_avgs, exp_avg_sqs
+
+    def _bind(self) -> tuple[list[torch.Tensor], ...] | None:
+        states = [self.optimizer.state.get(p) for p in self.optimizer.param_groups[0]["params"]]
+        if not all(state and isinstance(state.get("step"), torch.Tensor) and state["step"].dtype == torch.float32
+                   for state in states):
+            return None  # no state yet: Adam creates it at its first step
+        return ([s["step"] for s in states], [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states])
+
+    def __call__(self, grads: list[torch.Tensor]) -> None:
+        """One Adam step of the optimizer's parameters (``param_groups[0]["params"]`` order) with ``grads``."""
+        opt = self.optimizer
+        group = opt.param_groups[0]
+        if self._state is None and self.supported:
+            self._state = self._bind()
+        if self._state is None:
+            for p, g in zip(group["params"], grads, strict=True):
+                p.grad = g
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+            return
+        steps, exp_avgs, exp_avg_sqs = self._state
+        torch._foreach_add_(steps, 1)
+        torch._fused_adam_(group["params"], grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=group["lr"],
+                           beta1=group["betas"][0], beta2=group["betas"][1], weight_decay=group["weight_decay"],
+                           eps=group["eps"], maximize=group["maximize"], grad_scale=None, found_inf=None)
+
+
+class RegressionStep:
+    """One Adam step of the paper's regression: ``mean((Q(x, y, theta) - target)^2)`` on a minibatch.
+
+    The forward pass is that of :func:`~rp_torchrl.policies.dqn.q_values_from_cells` (the first
+    layer from the cells, no one-hot inputs) and the backward pass is written out, without an
+    autograd graph: the network is four small Linear layers, so per step the graph's bookkeeping
+    costs more than the arithmetic. The first layer's weight gradient is two ``index_add_`` of the
+    (B, H) gradient into the one-hot columns plus a (2, B) x (B, H) product for theta's columns. The gradients equal autograd's to float32
+    round-off (tests/test_dqn.py); the update is :class:`FusedAdamStep`.
+    """
+
+    def __init__(self, q_network: nn.Module, optimizer: torch.optim.Adam):
+        layers = list(q_network.children())
+        self.linears = layers[0::2]
+        activations = layers[1::2]
+        if (not all(isinstance(m, nn.Linear) for m in self.linears) or len(activations) != len(self.linears) - 1
+                or not all(isinstance(m, nn.LeakyReLU) for m in activations)):
+            raise ValueError("RegressionStep needs Linear layers with LeakyReLU between them (make_q_network)")
+        slopes = {m.negative_slope for m in activations}
+        if len(slopes) > 1 or min(slopes, default=0.0) < 0:
+            raise ValueError(f"RegressionStep needs one LeakyReLU slope >= 0; got {sorted(slopes)}")
+        self.negative_slope = float(slopes.pop()) if slopes else 0.0
+        self.params = [p for m in self.linears for p in (m.weight, m.bias)]
+        if [id(p) for p in optimizer.param_groups[0]["params"]] != [id(p) for p in self.params]:
+            raise ValueError("the optimizer must hold the network's parameters in q_network.parameters() order")
+        self.adam = FusedAdamStep(optimizer)
+
+    @torch.no_grad()
+    def gradients(self, cells: torch.Tensor, theta: torch.Tensor,
+                  target: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """The loss and its gradient in every parameter (``q_network.parameters()`` order).
+
+        ``cells``: (B, 2) int64, ``x`` and ``C + y`` (the one-hot columns of the first layer);
+        ``theta``: (B, 2) and ``target``: (B, 5) in the network's dtype.
+        """
+        slope = self.negative_slope
+        first = self.linears[0]
+        W1 = first.weight  # (H, 2C + 2)
+        C2 = W1.shape[1] - theta.shape[-1]
+        cell_rows = W1[:, :C2].t().contiguous()  # (2C, H)
+        h = torch.addmm(first.bias, theta, W1[:, C2:].t())
+        h += cell_rows.index_select(0, cells[:, 0])
+        h += cell_rows.index_select(0, cells[:, 1])
+        inputs = [nn.functional.leaky_relu_(h, slope)]  # the input of linears[i + 1], (B, H_i), post-activation
+        for layer in self.linears[1:-1]:
+            inputs.append(nn.functional.leaky_relu_(torch.addmm(layer.bias, inputs[-1], layer.weight.t()), slope))
+        last = self.linears[-1]
+        diff = torch.addmm(last.bias, inputs[-1], last.weight.t()).sub_(target)  # (B, 5)
+        loss = diff.pow(2).mean()
+        g = diff.mul_(2.0 / diff.numel())  # d loss / d output
+        grads: list[torch.Tensor] = []
+        for layer, a in zip(reversed(self.linears[1:]), reversed(inputs)):
+            grads += [g.sum(0), g.t() @ a]  # bias, weight (reversed below)
+            # back through the layer and the LeakyReLU before it; a > 0 exactly where its input was > 0
+            g = torch.ops.aten.leaky_relu_backward(g @ layer.weight, a, slope, True)
+        g_w1 = W1.new_zeros(W1.shape[1], W1.shape[0])  # (2C + 2, H): W1's gradient, transposed
+        g_w1[:C2].index_add_(0, cells[:, 0], g).index_add_(0, cells[:, 1], g)
+        torch.mm(theta.t(), g, out=g_w1[C2:])
+        grads += [g.sum(0), g_w1.t().contiguous()]
+        return loss, grads[::-1]
+
+    def __call__(self, cells: torch.Tensor, theta: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """One Adam step on the minibatch; returns the loss before the step (0-dim)."""
+        loss, grads = self.gradients(cells, theta, target)
+        self.adam(grads)
+        return loss
 
 
 class AdaptDQNTrainer:
@@ -68,11 +201,18 @@ class AdaptDQNTrainer:
     linearly from ``eps_init`` to ``eps_end`` over training (the EGreedyModule's epsilon is set from
     that schedule before each batch, so a resumed run continues it).
 
-    The defaults were chosen by measurement (docs/policies.md): 16M env steps in 625 batches of
-    1024 envs x 25 steps, 192 Adam steps of 1024 per batch, lr 1e-2 -> 1e-5; about 4 minutes on
-    the project's 2-core CPU in paper mode. What decides the score is precision: the types that
-    score worst have a fruit worth 0.1, where staying on or stepping onto it gains only about
-    1e-3 in (1 - gamma) Q, so many small Adam steps matter more than more env steps.
+    The defaults were chosen by measurement (docs/policies.md): 12M env steps in 468 batches of
+    1024 envs x 25 steps, 256 Adam steps of 1024 per batch (about 120k in all), lr 1e-2 -> 1e-5;
+    about 2 minutes of CPU on the project's 2-core machine in paper mode. What decides the score
+    is precision: the types that score worst have a fruit worth 0.1, where staying on or stepping
+    onto it gains only about 1e-3 in (1 - gamma) Q, so the number of small Adam steps matters
+    most; the env steps are cut from the earlier 16M to 12M with the Adam steps kept (at 8M one
+    seed fell below the target's minimum), and the collection is about a third of the time.
+
+    Paper mode's update step is :class:`RegressionStep`: the first layer from the cells (no
+    one-hot inputs), the backward pass written out and the fused Adam kernel; the minibatches of
+    a batch are gathered with one index op per tensor. ``td`` mode keeps TorchRL's ``DQNLoss`` and
+    autograd, with the same fused Adam step.
 
     Hooks: ``log(metrics, step)`` after every ``log_every`` batches with the training loss,
     epsilon, learning rate and env steps per second; ``progress(frames_done, total_frames)``
@@ -88,10 +228,10 @@ class AdaptDQNTrainer:
     def __init__(
         self,
         target: str = "qstar",
-        total_frames: int = 16_000_000,
+        total_frames: int = 12_000_000,
         num_envs: int = 1024,
         steps_per_batch: int = 25,
-        updates_per_batch: int = 192,
+        updates_per_batch: int = 256,
         minibatch_size: int = 1024,
         lr: float = 1e-2,
         lr_final: float = 1e-5,
@@ -113,7 +253,8 @@ class AdaptDQNTrainer:
     ):
         if target not in TRAINING_TARGETS:
             raise ValueError(f"target must be one of {TRAINING_TARGETS}; got {target!r}")
-        for name, value in (("total_frames", total_frames), ("num_envs", num_envs), ("steps_per_batch", steps_per_batch),
+        for name, value in (("total_frames", total_frames), ("num_envs", num_envs),
+                            ("steps_per_batch", steps_per_batch),
                             ("updates_per_batch", updates_per_batch), ("minibatch_size", minibatch_size),
                             ("replay_size", replay_size), ("log_every", log_every)):
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -150,7 +291,7 @@ class AdaptDQNTrainer:
             self.loss_module = DQNLoss(self.actor, loss_function="l2", delay_value=True)
             self.loss_module.make_value_estimator(gamma=self.spec.gamma)
             self.target_updater = SoftUpdate(self.loss_module, tau=self.target_update_tau)
-        self.optimizer = torch.optim.Adam(self.q_network.parameters(), lr=self.lr)
+        self.optimizer = make_adam(self.q_network.parameters(), self.lr)
         self.lr_scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=self.num_batches,
                                                                        eta_min=self.lr_final)
         self.step = 0  # collected batches trained on so far
@@ -212,7 +353,10 @@ class AdaptDQNTrainer:
         if self.target == "qstar":
             q_star = grid_q_star(self.train_grid_step, self.spec, self.cache_dir)
             q_target_table = (self.target_scale * q_star).to(device=self.device, dtype=torch.float32)  # (K, S, A)
+            regression_step = RegressionStep(self.q_network, self.optimizer)
         else:
+            params = list(self.q_network.parameters())
+            adam = FusedAdamStep(self.optimizer)
             replay = TensorDictReplayBuffer(storage=LazyTensorStorage(self.replay_size, device=self.device),
                                             batch_size=self.minibatch_size)
 
@@ -226,18 +370,19 @@ class AdaptDQNTrainer:
                 frames_since += batch.numel()
 
                 if self.target == "qstar":
-                    # Regression data: the 52 inputs of every visited state and Q*_theta_iter(s, .) there.
-                    inputs = batch.get("observation_aug")
-                    state = batch.get("x_cell") * C + batch.get("y_cell")
-                    targets = q_target_table[grid_index(batch.get("theta"), self.train_grid_step), state]
-                    for _ in range(self.updates_per_batch):
-                        idx = torch.randint(len(inputs), (self.minibatch_size,), device=self.device)
-                        prediction = self.q_network(inputs.index_select(0, idx))
-                        loss = (prediction - targets.index_select(0, idx)).pow(2).mean()
-                        self.optimizer.zero_grad(set_to_none=True)
-                        loss.backward()
-                        self.optimizer.step()
-                        losses.append(loss.detach())
+                    # Regression data of the visited states: the one-hot columns x and C + y, theta_t, and
+                    # (1 - gamma) Q*_theta_iter(s, .); every minibatch of the batch gathered in one index op each.
+                    x_cell, y_cell = batch.get("x_cell"), batch.get("y_cell")
+                    cells = torch.stack([x_cell, C + y_cell], -1)  # (F, 2)
+                    theta = batch.get("observation_aug")[:, 2 * C:]  # (F, 2): theta_t as the network reads it
+                    targets = q_target_table[grid_index(batch.get("theta"), self.train_grid_step), x_cell * C + y_cell]
+                    U, B = self.updates_per_batch, self.minibatch_size
+                    idx = torch.randint(len(cells), (U * B,), device=self.device)
+                    mb_cells = cells.index_select(0, idx).view(U, B, 2)
+                    mb_theta = theta.index_select(0, idx).view(U, B, -1)
+                    mb_targets = targets.index_select(0, idx).view(U, B, -1)
+                    for u in range(U):
+                        losses.append(regression_step(mb_cells[u], mb_theta[u], mb_targets[u]))
                 else:
                     transitions = batch.select("observation_aug", "action", ("next", "observation_aug"),
                                                ("next", "reward"), ("next", "done"), ("next", "terminated"))
@@ -248,7 +393,7 @@ class AdaptDQNTrainer:
                         loss = self.loss_module(replay.sample())["loss"]
                         self.optimizer.zero_grad(set_to_none=True)
                         loss.backward()
-                        self.optimizer.step()
+                        adam([p.grad for p in params])
                         self.target_updater.step()
                         losses.append(loss.detach())
 
@@ -271,7 +416,7 @@ class AdaptDQNTrainer:
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
-        """The checkpoint: architecture, game, config, network, optimiser, lr schedule, step (and td's target network)."""
+        """The checkpoint: architecture, game, config, network, optimiser, lr schedule and step (td: target network)."""
         ckpt = {
             "format": CHECKPOINT_FORMAT,
             "architecture": architecture(self.spec),
@@ -301,7 +446,8 @@ class AdaptDQNTrainer:
         check_architecture(ckpt["architecture"], architecture(self.spec))
         saved_target = ckpt.get("config", {}).get("target")
         if saved_target != self.target:
-            raise ValueError(f"checkpoint was trained with target={saved_target!r}; this trainer has target={self.target!r}")
+            raise ValueError(f"checkpoint was trained with target={saved_target!r}; "
+                             f"this trainer has target={self.target!r}")
         self.q_network.load_state_dict(ckpt["q_network"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.lr_scheduler.load_state_dict(ckpt["lr_scheduler"])
