@@ -378,3 +378,40 @@ def test_default_budget_reaches_the_quality_target():
     policy = AdaptDQNTrainer(target="qstar", seed=0).train()
     scores = quality.QualityScorer().scores(policy)
     assert scores.mean() >= 0.98 and scores.min() >= 0.90, (float(scores.mean()), float(scores.min()))
+
+
+# ------------------------------------------------------------------ checkpoints that cannot lie
+def test_a_checkpoint_of_another_game_is_refused_naming_the_fields(q_cache, tmp_path):
+    other = GameSpec(gamma=0.95)
+    trainer = small_trainer(q_cache, spec=other, total_frames=64 * 25 * 2)
+    trainer.train()
+    path = trainer.save_checkpoint(tmp_path / "checkpoint.pt")
+    with pytest.raises(ValueError, match=r"another game: env\.gamma: checkpoint has 0\.95, this run has 0\.99"):
+        small_trainer(q_cache).load_checkpoint(path)
+    with pytest.raises(ValueError, match=r"env\.gamma"):
+        AdaptDQNPolicy.from_checkpoint(path, SPEC)
+    assert AdaptDQNPolicy.from_checkpoint(path, other).spec == other  # the same game is accepted
+    assert not list(tmp_path.glob(".checkpoint.pt.tmp*"))  # written atomically, no temporary left
+
+
+class _Planted:
+    """A pickle that would create a file when loaded."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_a_planted_pickle_is_not_run_and_is_refused(tmp_path):
+    marker, path = tmp_path / "ran", tmp_path / "checkpoint.pt"
+    torch.save({"format": "rp_torchrl.adapt_dqn/1", "payload": _Planted(marker)}, path)
+    with pytest.raises(ValueError, match="cannot be read as an AdaptDQN checkpoint"):
+        AdaptDQNPolicy.from_checkpoint(path, SPEC)
+    assert not marker.exists()
+
+
+def test_a_diverging_run_stops_with_the_batch_and_the_remedy(q_cache):
+    with pytest.raises(FloatingPointError, match=r"diverged: the loss is (nan|inf) at batch \d+ of 20 .* lower algo\.train\.lr"):
+        small_trainer(q_cache, lr=1e12, lr_final=1e11).train()

@@ -234,15 +234,15 @@ def test_theorem_1_gold_end_instance():
 
 # ------------------------------------------------------------ bad input
 @pytest.mark.parametrize("kwargs, field", [
-    ({"fruit_cells": (4, 25)}, "game.fruit_cells[1]"),
-    ({"fruit_cells": (-1, 20)}, "game.fruit_cells[0]"),
-    ({"start_x": 25}, "game.start_x"),
-    ({"start_y": -1}, "game.start_y"),
-    ({"gamma": 1.0}, "game.gamma"),
-    ({"gamma": -0.1}, "game.gamma"),
-    ({"move_success": 1.5}, "game.move_success"),
-    ({"horizon": 0}, "game.horizon"),
-    ({"tau": 0.0}, "game.tau"),
+    ({"fruit_cells": (4, 25)}, "env.fruit_cells[1]"),
+    ({"fruit_cells": (-1, 20)}, "env.fruit_cells[0]"),
+    ({"start_x": 25}, "env.start_x"),
+    ({"start_y": -1}, "env.start_y"),
+    ({"gamma": 1.0}, "env.gamma"),
+    ({"gamma": -0.1}, "env.gamma"),
+    ({"move_success": 1.5}, "env.move_success"),
+    ({"horizon": 0}, "env.horizon"),
+    ({"tau": 0.0}, "env.tau"),
 ])
 def test_bad_game_spec_is_refused_naming_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field.replace("[", r"\[").replace("]", r"\]")) as err:

@@ -523,7 +523,7 @@ def test_bad_trajectories_raise_clear_errors(make):
 
 def test_mce_refuses_partial_episodes():
     module = MCEIRLInference(SPEC)
-    with pytest.raises(ValueError, match="whole episodes of game.horizon = 500"):
+    with pytest.raises(ValueError, match="whole episodes of env.horizon = 500"):
         module.infer(torch.zeros(1, 1, 100, dtype=torch.long), torch.zeros(1, 1, 100, dtype=torch.long))
 
 

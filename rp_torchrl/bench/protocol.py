@@ -7,8 +7,8 @@ episodes: the table changes at most episodes of a run under MCE-IRL (measured: a
 trained network), so the cost is close to linear in episodes. The baseline is the former scoring: the
 dense G propagation (:meth:`~rp_torchrl.game.mdp.FactoredMDP.episode_totals_reference`) of every table
 that changed, without canonical tables. The network is untrained unless ``RP_TORCHRL_BENCH_CHECKPOINT``
-names a checkpoint of ``train.py algo=adaptdqn`` (an untrained network's table changes at every episode:
-the worst case).
+names a checkpoint of ``train.py algo=adaptdqn``: an untrained network's table hardly depends on theta,
+so its figure is a best case; a trained network's is the one to quote.
 """
 
 from __future__ import annotations
@@ -35,7 +35,8 @@ def _network(spec: GameSpec) -> tuple[AdaptDQNPolicy, str]:
     if path:
         return AdaptDQNPolicy.from_checkpoint(path, spec), f"network of {path}"
     torch.manual_seed(0)
-    return AdaptDQNPolicy(make_q_network(spec), spec), "untrained network (its table changes at every episode)"
+    return AdaptDQNPolicy(make_q_network(spec), spec), ("untrained network (its table hardly depends on theta: "
+                                                         "a best case; RP_TORCHRL_BENCH_CHECKPOINT for a trained one)")
 
 
 def figures(ctx: BenchContext) -> list[Figure]:

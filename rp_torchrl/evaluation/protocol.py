@@ -40,7 +40,7 @@ from .returns import ExpectedReturns
 MODES = ("exact", "rollout")
 # How the exact mode draws x's episodes, part of the inference pass's cache key: a change of the
 # random streams must not reuse estimates drawn the old way.
-STREAMS = "per-type streams/1"
+STREAMS = "per-type streams/2"
 
 
 @dataclass

@@ -54,21 +54,21 @@ class GameSpec:
     def __post_init__(self) -> None:
         # Hydra hands lists; keep the dataclass hashable.
         object.__setattr__(self, "fruit_cells", tuple(int(c) for c in self.fruit_cells))
-        _require(isinstance(self.size, int) and self.size >= 2, "game.size", "an integer >= 2", self.size)
+        _require(isinstance(self.size, int) and self.size >= 2, "env.size", "an integer >= 2", self.size)
         n_cells = self.size * self.size
         cells = f"a cell index in 0..{n_cells - 1}"
-        _require(len(self.fruit_cells) == 2, "game.fruit_cells", "two cell indices", self.fruit_cells)
+        _require(len(self.fruit_cells) == 2, "env.fruit_cells", "two cell indices", self.fruit_cells)
         for k, c in enumerate(self.fruit_cells):
-            _require(0 <= c < n_cells, f"game.fruit_cells[{k}]", cells, c)
-        _require(self.fruit_cells[0] != self.fruit_cells[1], "game.fruit_cells", "two distinct cells", self.fruit_cells)
-        _require(isinstance(self.start_x, int) and 0 <= self.start_x < n_cells, "game.start_x", cells, self.start_x)
-        _require(isinstance(self.start_y, int) and 0 <= self.start_y < n_cells, "game.start_y", cells, self.start_y)
-        _require(0.0 <= self.move_success <= 1.0, "game.move_success", "in [0, 1]", self.move_success)
-        _require(math.isfinite(self.collision_cost), "game.collision_cost", "a finite number", self.collision_cost)
-        _require(math.isfinite(self.proximity_cost), "game.proximity_cost", "a finite number", self.proximity_cost)
-        _require(0.0 <= self.gamma < 1.0, "game.gamma", "in [0, 1)", self.gamma)
-        _require(self.tau > 0.0 and math.isfinite(self.tau), "game.tau", "a finite number > 0", self.tau)
-        _require(isinstance(self.horizon, int) and self.horizon >= 1, "game.horizon", "an integer >= 1", self.horizon)
+            _require(0 <= c < n_cells, f"env.fruit_cells[{k}]", cells, c)
+        _require(self.fruit_cells[0] != self.fruit_cells[1], "env.fruit_cells", "two distinct cells", self.fruit_cells)
+        _require(isinstance(self.start_x, int) and 0 <= self.start_x < n_cells, "env.start_x", cells, self.start_x)
+        _require(isinstance(self.start_y, int) and 0 <= self.start_y < n_cells, "env.start_y", cells, self.start_y)
+        _require(0.0 <= self.move_success <= 1.0, "env.move_success", "in [0, 1]", self.move_success)
+        _require(math.isfinite(self.collision_cost), "env.collision_cost", "a finite number", self.collision_cost)
+        _require(math.isfinite(self.proximity_cost), "env.proximity_cost", "a finite number", self.proximity_cost)
+        _require(0.0 <= self.gamma < 1.0, "env.gamma", "in [0, 1)", self.gamma)
+        _require(self.tau > 0.0 and math.isfinite(self.tau), "env.tau", "a finite number > 0", self.tau)
+        _require(isinstance(self.horizon, int) and self.horizon >= 1, "env.horizon", "an integer >= 1", self.horizon)
 
     @property
     def num_cells(self) -> int:

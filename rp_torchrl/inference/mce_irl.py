@@ -108,7 +108,7 @@ class MCEIRLInference(TypeInference):
         if x_cells.shape[-1] != self.spec.horizon:
             # mu(theta) is the expectation over a spec.horizon-step episode: a shorter observed
             # episode would bias every update toward smaller counts.
-            raise ValueError(f"MCE-IRL needs whole episodes of game.horizon = {self.spec.horizon} steps; "
+            raise ValueError(f"MCE-IRL needs whole episodes of env.horizon = {self.spec.horizon} steps; "
                              f"got T = {x_cells.shape[-1]}")
 
     def _check_chunk(self, state: TensorDict, x_cells: torch.Tensor, x_actions: torch.Tensor) -> None:

@@ -59,8 +59,8 @@ def streamed_episodes(sampler: PartnerSampler, type_idx: torch.Tensor, *, type_k
 
     The rows are ``runs`` partners per type, type-major (row ``k * runs + r`` has type
     ``type_idx[k * runs + r] = k``, an index into the sampler's policies). Type k draws from its own
-    generator, seeded by :func:`~rp_torchrl.game.streams.stream_seed` (``seed``, ``type_keys[k]``): for every episode, in
-    order, one (runs, T) block of uniforms. A row's episodes thus depend on its type's key, its run
+    generator, seeded by :func:`~rp_torchrl.game.streams.stream_seed` (``seed``, ``type_keys[k]``): for every
+    episode, in order, one (T, runs) block of uniforms. A row's episodes thus depend on its type's key, its run
     and the episode only, not on which other types share the batch nor on how many episodes a
     draw fetches: the shards of a protocol (``eval.shard``) give the rows of the whole run exactly.
     """
@@ -72,14 +72,16 @@ def streamed_episodes(sampler: PartnerSampler, type_idx: torch.Tensor, *, type_k
     dtype = torch.uint8 if sampler.spec.num_cells <= 256 else torch.long
 
     def draw(e: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
-        # sampled row (k * R + r) * n + j is episode e + j of run r of type k; uniforms time-major
-        uniforms = torch.empty(T, K, R, n, dtype=torch.float64, device=device)
-        for j in range(n):
-            for k, generator in enumerate(generators):
-                uniforms[:, k, :, j] = torch.rand(R, T, generator=generator, dtype=torch.float64, device=device).T
-        cells, actions = sampler.sample(type_idx.repeat_interleave(n, 0), dtype=dtype,
-                                        uniforms=uniforms.view(T, K * R * n))
-        return cells.view(K * R, n, -1), actions.view(K * R, n, -1)
+        # Sampled row (k * n + j) * R + r is episode e + j of run r of type k: for each type and episode one
+        # (T, R) block of its stream fills a contiguous slab of the time-major uniforms.
+        uniforms = torch.empty(T, K, n, R, dtype=torch.float64, device=device)
+        for k, generator in enumerate(generators):
+            for j in range(n):
+                uniforms[:, k, j] = torch.rand(T, R, generator=generator, dtype=torch.float64, device=device)
+        rows = torch.arange(K, device=device).repeat_interleave(n * R)  # the type of each sampled row
+        cells, actions = sampler.sample(type_idx[rows * R], dtype=dtype, uniforms=uniforms.view(T, K * n * R))
+        # back to the pass's layout, partner-major: row k * R + r, episode j (a copy of one byte a step)
+        return tuple(x.view(K, n, R, -1).transpose(1, 2).reshape(K * R, n, -1) for x in (cells, actions))
 
     return draw
 

@@ -255,6 +255,8 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
                         **kwargs) -> "AdaptDQNPolicy":
         """The greedy policy of the network saved in a checkpoint of :class:`AdaptDQNTrainer`."""
         ckpt = load_checkpoint_file(path, device)
+        if spec is not None and "game" in ckpt:
+            check_game(ckpt["game"], spec)
         spec = spec if spec is not None else GameSpec(**ckpt["game"]) if "game" in ckpt else GameSpec()
         arch = ckpt["architecture"]
         q_network = make_q_network(spec, arch["hidden_sizes"], arch["negative_slope"], device)
@@ -266,12 +268,35 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
 
 # ---------------------------------------------------------------------- checkpoints
 def load_checkpoint_file(path: str | Path, device: torch.device | str = "cpu") -> dict[str, Any]:
-    """Read a checkpoint dict and check that it is one of AdaptDQN's."""
-    ckpt = torch.load(path, map_location=device, weights_only=False)
+    """Read a checkpoint dict and check that it is one of AdaptDQN's.
+
+    Loaded with ``weights_only=True``: tensors, numbers, strings and containers only, so a file
+    planted in a run folder cannot run code when it is loaded."""
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=True)
+    except FileNotFoundError:
+        raise ValueError(f"algo.train.checkpoint: no such file {path}") from None
+    except Exception as error:  # a truncated file, a pickle of arbitrary objects, not a torch file at all
+        raise ValueError(f"{path} cannot be read as an AdaptDQN checkpoint ({type(error).__name__}: "
+                         f"{str(error).splitlines()[0] if str(error) else ''})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
         raise ValueError(f"{path} is not an AdaptDQN checkpoint (format {CHECKPOINT_FORMAT!r}); found {found!r}")
     return ckpt
+
+
+def check_game(saved: dict[str, Any], spec: GameSpec) -> None:
+    """Refuse a checkpoint trained on another game: a ValueError naming every ``env.*`` field that differs
+    (a network trained with env.gamma=0.95 is not a policy of the gamma = 0.99 game)."""
+    current = spec.to_dict()
+    diffs = [f"env.{k}: checkpoint has {saved.get(k)!r}, this run has {current.get(k)!r}"
+             for k in sorted(set(saved) | set(current)) if _plain(saved.get(k)) != _plain(current.get(k))]
+    if diffs:
+        raise ValueError("the checkpoint was trained on another game: " + "; ".join(diffs))
+
+
+def _plain(value):
+    return list(value) if isinstance(value, (list, tuple)) else value
 
 
 def check_architecture(saved: dict[str, Any], expected: dict[str, Any]) -> None:

@@ -20,6 +20,7 @@ and no greedy action changes.
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -36,8 +37,8 @@ from ..envs import GatheringEnv, GridTheta, ThetaTransform
 from ..game.spec import GameSpec, grid_points_per_side, theta_grid
 from ..game.tables import best_responses, cached, default_cache_dir
 from ..inference.base import OracleInference
-from .dqn import (CHECKPOINT_FORMAT, AdaptDQNPolicy, architecture, check_architecture, load_checkpoint_file,
-                  make_exploration_policy, make_q_network, make_qvalue_actor)
+from .dqn import (CHECKPOINT_FORMAT, AdaptDQNPolicy, architecture, check_architecture, check_game,
+                  load_checkpoint_file, make_exploration_policy, make_q_network, make_qvalue_actor)
 
 TRAINING_TARGETS = ("qstar", "td")
 
@@ -397,6 +398,13 @@ class AdaptDQNTrainer:
                         self.target_updater.step()
                         losses.append(loss.detach())
 
+                # a diverged network would be evaluated as if it were a policy: stop, and say how to avoid it
+                last = losses[-1] if losses else None
+                if last is not None and not torch.isfinite(last):
+                    raise FloatingPointError(
+                        f"AdaptDQN training diverged: the loss is {float(last)} at batch {self.step + 1} of "
+                        f"{self.num_batches} (env step {(self.step + 1) * self.frames_per_batch}); lower algo.train.lr "
+                        f"(now {self.lr:g}) or algo.train.target_scale")
                 self.lr_scheduler.step()
                 self.step += 1
                 if self.progress is not None:
@@ -436,7 +444,17 @@ class AdaptDQNTrainer:
         """``torch.save`` of :meth:`state_dict` to ``path`` (parent folders are created)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        torch.save(self.state_dict(), path)
+        # atomically: a crash while saving leaves the previous checkpoint, never half of one
+        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+        try:
+            with open(tmp, "wb") as f:
+                torch.save(self.state_dict(), f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
         return path
 
     def load_checkpoint(self, path: str | Path) -> None:
@@ -444,6 +462,8 @@ class AdaptDQNTrainer:
         (or of the other training mode) raises a ValueError that names what differs."""
         ckpt = load_checkpoint_file(path, self.device)
         check_architecture(ckpt["architecture"], architecture(self.spec))
+        if "game" in ckpt:
+            check_game(ckpt["game"], self.spec)
         saved_target = ckpt.get("config", {}).get("target")
         if saved_target != self.target:
             raise ValueError(f"checkpoint was trained with target={saved_target!r}; "
