@@ -1,4 +1,4 @@
-"""Inference error of MCE-IRL and of the Bayesian posterior over the test types (issue 3, SPEC.md).
+"""Inference error of MCE-IRL and of the Bayesian posterior over the test types (issue 3, docs/game.md).
 
 For every theta_test in Theta_step (default Theta_0.1, 441 types) and R independent runs, x
 plays E episodes (sampled on its own: x ignores y); both modules see the same episodes. For
@@ -6,7 +6,7 @@ episode e, theta_e is the estimate used during episode e (theta_1 is the prior, 
 both). Printed per module and reported episode:
 
 * avg error: mean over types of the run-mean of ``|theta_e - theta_test|_2``;
-* worst error: max over types of that run-mean (SPEC.md's worst case), and the type;
+* worst error: max over types of that run-mean (docs/game.md's worst case), and the type;
 * avg / worst policy distance: the same for the occupancy-weighted total variation between
   x's policies under theta_e and theta_test (``evaluation.partner_policy_distance``), which
   shows how far the estimate is in behaviour where theta is not identifiable.

@@ -9,7 +9,7 @@ its ``algo.name``, plus its inference module when that is not the one the algo u
 (e.g. ``adaptpool_0.25 (bayes)``). The figures, ``report.md`` (tables) and ``report.json`` (the same
 numbers, for programs) go to ``--out``.
 
-Statistics follow SPEC.md: over the R runs of each test type the mean, then over the test types the
+Statistics follow docs/game.md: over the R runs of each test type the mean, then over the test types the
 average or the worst case (the minimum of the total reward, the maximum of the regret and of the
 inference error). Their 95% intervals are percentile bootstrap intervals over runs: the R runs
 are resampled with replacement, the same runs for every test type (a run index is one draw of

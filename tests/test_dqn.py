@@ -1,4 +1,4 @@
-"""AdaptDQN: the network of SPEC.md, its greedy policy, the trainer and its checkpoints."""
+"""AdaptDQN: the network of docs/game.md, its greedy policy, the trainer and its checkpoints."""
 
 from __future__ import annotations
 

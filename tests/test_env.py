@@ -46,7 +46,7 @@ def test_truncation_after_the_horizon():
 
 @pytest.mark.parametrize("which", ["best_response", "uniform"])
 def test_sampled_totals_match_the_exact_episode_return(which):
-    """Mean total reward of sampled episodes = G of SPEC.md, within 4 standard errors."""
+    """Mean total reward of sampled episodes = G of docs/game.md, within 4 standard errors."""
     thetas = torch.tensor([[1.0, -1.0], [-0.5, 0.8], [0.2, 0.2]], dtype=torch.float64)
     n = 400
     env = GatheringEnv(batch_size=3 * n, theta=thetas.repeat_interleave(n, 0), seed=7)

@@ -76,7 +76,7 @@ def test_soft_bellman_policy_satisfies_the_soft_bellman_equation():
 
 
 def test_soft_bellman_equals_plain_soft_value_iteration():
-    """The Newton solver against SPEC.md's own procedure: soft VI to a sup-norm change < 1e-10."""
+    """The Newton solver against docs/game.md's own procedure: soft VI to a sup-norm change < 1e-10."""
     theta = THETAS[:2]
     P = single_agent_kernel(SPEC)
     reward = theta @ cell_features(SPEC).T

@@ -78,7 +78,7 @@ def test_fixed_choices_are_optimal_on_the_full_candidate_table(small_choice, sma
     worst, mean = regret.amax(0), regret.mean(0)
     assert (worst[mm.index] <= worst + 1e-9).all()
     assert (mean[best.index] <= mean + 1e-9).all()
-    # SPEC.md's tie rule: among candidates within 1e-9 of the best, the lowest grid index
+    # docs/game.md's tie rule: among candidates within 1e-9 of the best, the lowest grid index
     assert mm.index == int((worst <= worst.min() + 1e-9).nonzero()[0])
     assert best.index == int((mean <= mean.min() + 1e-9).nonzero()[0])
     # the choices carry their candidate's exact regrets

@@ -1,4 +1,4 @@
-# The 5x5 gathering game of SPEC.md; every value is a default and can be overridden, e.g. env.gamma=0.95.
+# The 5x5 gathering game of docs/game.md; every value is a default and can be overridden, e.g. env.gamma=0.95.
 _target_: rp_torchrl.game.GameSpec
 size: 5
 fruit_cells: [4, 20]

@@ -6,7 +6,7 @@ soft-Bellman policy for its type; agent y's action comes from the input tensordi
 
 Keys (batch ``[B]``):
 
-* ``observation`` (B, 50) float: one-hot(x) then one-hot(y) (SPEC.md);
+* ``observation`` (B, 50) float: one-hot(x) then one-hot(y) (docs/game.md);
 * ``x_cell``, ``y_cell`` (B,) int64: the two cells;
 * ``x_action`` (B,) int64: the action x took on the last step (-1 right after a reset);
 * ``theta`` (B, 2): the true type of each instance's partner (what an oracle would see);

@@ -5,7 +5,7 @@ type, a constant, sequential MCE-IRL, the Bayesian posterior, ...): the transfor
 what y observes and writes what it emits, so swapping the source changes nothing else.
 
 Written keys (batch ``[B]``): ``theta_t`` (B, 2); ``observation_aug`` (B, 52) = observation
-then theta_t, the input of a type-conditioned policy network (SPEC.md); and, for modules with
+then theta_t, the input of a type-conditioned policy network (docs/game.md); and, for modules with
 a posterior over a grid, ``theta_posterior`` (B, K).
 
 The estimates must outlive an episode (one partner plays many episodes), so the inference

@@ -1,4 +1,4 @@
-"""The paper's test phase (SPEC.md, "Evaluation protocol"), in two modes that must agree.
+"""The paper's test phase (docs/game.md, "Evaluation protocol"), in two modes that must agree.
 
 For each test type theta_test of a grid (Theta_0.1: 441), R independent runs of E episodes
 with a fresh partner of that type; the inference module starts at its prior and updates as the
@@ -6,7 +6,7 @@ episodes go; in episode e agent y plays ``s -> psi(s, theta_e)``.
 
 * ``exact``: x's episodes are sampled (x ignores y), the inference module consumes them
   standalone, and the total reward of episode e is its expectation given theta_e,
-  ``G_{theta_test}(psi(., theta_e))``, computed exactly (SPEC.md allows this), at every episode
+  ``G_{theta_test}(psi(., theta_e))``, computed exactly (docs/game.md allows this), at every episode
   or, with ``score_episodes``, at chosen ones (the estimates still run through every episode).
 * ``rollout``: every step is sampled through the TorchRL pipeline: GatheringEnv, the
   ThetaTransform fed by the inference module, the policy module.
@@ -27,7 +27,6 @@ from ..envs.transforms import ThetaTransform
 from ..game.mdp import gathering_mdp
 from ..game.sampling import PartnerSampler
 from ..game.soft_bellman import soft_bellman_policy
-from ..game.solvers import episode_return
 from ..game.spec import GameSpec, grid_points_per_side, theta_grid
 from ..game.tables import cached, optimal_values, value_table
 from ..inference.base import TypeInference
@@ -133,7 +132,7 @@ def scored_episodes(spec, episodes: int) -> list[int]:
 
 
 def check_compatible(mode: str, inference: TypeInference) -> None:
-    """The exact mode fixes theta_e for a whole episode (SPEC.md): it cannot replay an inference
+    """The exact mode fixes theta_e for a whole episode (docs/game.md): it cannot replay an inference
     module that changes its estimate after every step."""
     if mode == "exact" and inference.update_every != "episode":
         raise ValueError(f"eval.mode=exact needs an inference module that updates between episodes; "
@@ -188,9 +187,10 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
 
     ``progress_bar(total, desc)`` makes a bar with ``update()`` (e.g. RunContext.progress_bar).
     ``sample_rows`` bounds how many x episodes the exact mode samples at once (memory: their
-    uniforms, ``sample_rows * horizon * 8`` bytes, and the episodes, a quarter of that). In the exact mode the inference pass does not depend
-    on the policy: for a policy that reads only theta_t it is computed once per (inference
-    module, protocol, seed) and kept in ``cache_dir``, so the runs of a sweep share it.
+    uniforms, ``sample_rows * horizon * 8`` bytes, and the episodes, a quarter of that). In the exact
+    mode the inference pass does not depend on the policy: for a policy that reads only theta_t it is
+    computed once per (inference module, protocol, seed) and kept in ``cache_dir``, so the runs of a
+    sweep share it. ``cfg.shard`` runs a slice of the test types (:func:`shard_type_index`).
     """
     check_compatible(cfg.mode, inference)
     start = time.perf_counter()
@@ -287,8 +287,9 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
             if progress is not None:
                 progress.update(1)
 
-    return ProtocolResults(types=types.cpu(), totals=totals.reshape(K, R, E).cpu(), thetas=thetas.reshape(K, R, E, 2).cpu(),
-                           optimal=optimal_G.cpu(), mode=cfg.mode, wall_time=time.perf_counter() - start,
+    return ProtocolResults(types=types.cpu(), totals=totals.reshape(K, R, E).cpu(),
+                           thetas=thetas.reshape(K, R, E, 2).cpu(), optimal=optimal_G.cpu(), mode=cfg.mode,
+                           wall_time=time.perf_counter() - start,
                            type_index=type_keys.cpu(), grid_size=len(grid), shard=cfg.shard)
 
 

@@ -1,4 +1,4 @@
-"""What the protocol measures, per (test type, run, episode), and the figures SPEC.md reports."""
+"""What the protocol measures, per (test type, run, episode), and the figures docs/game.md reports."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Grid dynamics, cell features and rewards of the gathering game, as batched tensors.
 
-Conventions (SPEC.md): cell ``c = row * size + col``; joint state ``s = x * C + y`` with
+Conventions (docs/game.md): cell ``c = row * size + col``; joint state ``s = x * C + y`` with
 ``C = size**2``; actions 0 up, 1 left, 2 down, 3 right, 4 stay.
 """
 
@@ -38,7 +38,7 @@ def _kernel(size: int, move_success: float) -> torch.Tensor:
 
 
 def single_agent_kernel(spec: GameSpec, dtype=torch.float64, device=None) -> torch.Tensor:
-    """The single-agent kernel ``P[a, c, c']`` of SPEC.md, shape (5, C, C).
+    """The single-agent kernel ``P[a, c, c']`` of docs/game.md, shape (5, C, C).
 
     ``P[a, c, .] = q * e_{move(c, a)} + (1 - q) / 4 * sum_{d in 4 directions} e_{move(c, d)}``
     with ``q = move_success``: the intended move happens with probability q, otherwise the

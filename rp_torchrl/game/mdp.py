@@ -170,7 +170,7 @@ class FactoredMDP(TabularMDP):
 
     @property
     def is_stencil(self) -> bool:
-        """Whether every move of both agents stays within a cell's 5-point neighbourhood (SPEC.md's kernel)."""
+        """Whether every move of both agents stays within a cell's 5-point neighbourhood (docs/game.md's kernel)."""
         if not hasattr(self, "_is_stencil"):
             n = _grid_side(self.num_cells)
             self._is_stencil = n is not None and _covers(self.agent_kernel, n) and _covers(self.partner_kernel, n)

@@ -1,6 +1,6 @@
 """Agent x's maximum-causal-entropy (soft-Bellman) policy, batched over types.
 
-SPEC.md, infinite horizon, discounted, temperature tau::
+docs/game.md, infinite horizon, discounted, temperature tau::
 
     Q(c, a)     = R^x(c) + gamma * sum_c' P[a, c, c'] V(c')
     V(c)        = tau * logsumexp_a Q(c, a) / tau

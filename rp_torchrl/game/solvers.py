@@ -1,4 +1,4 @@
-"""Best responses and the two values everything is measured with (SPEC.md), for any TabularMDP.
+"""Best responses and the two values everything is measured with (docs/game.md), for any TabularMDP.
 
 * ``best_response``: the optimal stationary deterministic policy pi* and Q* by policy
   iteration with exact evaluation (a linear solve), ties broken toward the lowest action.
@@ -16,7 +16,7 @@ import torch
 
 from .mdp import TabularMDP
 
-TIE_TOL = 1e-9  # SPEC.md: actions within 1e-9 of the best count as tied
+TIE_TOL = 1e-9  # docs/game.md: actions within 1e-9 of the best count as tied
 
 
 class BestResponse(NamedTuple):
@@ -42,7 +42,7 @@ def policy_probs(policy: torch.Tensor, num_actions: int, dtype=torch.float64) ->
 
 def first_argmin(scores: torch.Tensor, tie_tol: float = TIE_TOL) -> torch.Tensor:
     """Along the last dimension, the lowest index among the scores within ``tie_tol`` of the
-    minimum: the one tie rule of SPEC.md (actions, pool points, candidates, grid points)."""
+    minimum: the one tie rule of docs/game.md (actions, pool points, candidates, grid points)."""
     near_best = scores <= scores.amin(-1, keepdim=True) + tie_tol
     return near_best.to(torch.uint8).argmax(-1)  # argmax returns the first maximal index
 
@@ -78,7 +78,7 @@ def best_response(mdp: TabularMDP, max_iter: int = 100, tie_tol: float = TIE_TOL
     Policy iteration ends in a finite number of steps at an exactly optimal policy; a state
     switches action only if that gains more than ``tie_tol``, so round-off between tied actions
     cannot make it cycle. The returned table is ``greedy_policy(Q*)`` (lowest index among
-    ties), as SPEC.md pins; its value equals V* because it differs from the policy-iteration
+    ties), as docs/game.md pins; its value equals V* because it differs from the policy-iteration
     fixed point only between tied actions.
     """
     B, S, A = mdp.batch_size, mdp.num_states, mdp.num_actions

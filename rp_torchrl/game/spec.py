@@ -1,6 +1,6 @@
-"""The gathering game's fixed parameters (SPEC.md), validated once, up front.
+"""The gathering game's fixed parameters (docs/game.md), validated once, up front.
 
-Every value of SPEC.md is a field of :class:`GameSpec`; each one can be changed by config
+Every value of docs/game.md is a field of :class:`GameSpec`; each one can be changed by config
 and changing it changes nothing else. Validation raises a ``ValueError`` that names the
 field and its allowed values before any work starts.
 """
@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-# Action order of both agents (SPEC.md): the index is the action id.
+# Action order of both agents (docs/game.md): the index is the action id.
 ACTIONS: tuple[str, ...] = ("up", "left", "down", "right", "stay")
 NUM_ACTIONS = len(ACTIONS)
 # (d_row, d_col) of each action; "stay" does not move.
@@ -31,7 +31,7 @@ def _require(ok: bool, name: str, allowed: str, value: Any) -> None:
 class GameSpec:
     """All numbers that define the game, agent x's behaviour and the evaluation horizon.
 
-    Attributes mirror SPEC.md: a ``size`` x ``size`` grid with cells ``c = row * size + col``;
+    Attributes mirror docs/game.md: a ``size`` x ``size`` grid with cells ``c = row * size + col``;
     fruit ``k`` at ``fruit_cells[k]`` worth ``theta[k]``; agent x starts at ``start_x``, agent
     y at ``start_y``; a move succeeds with ``move_success`` and otherwise the agent lands on
     one of its four neighbours uniformly (off-grid moves stay put); y pays ``collision_cost``

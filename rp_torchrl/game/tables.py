@@ -210,7 +210,7 @@ def regret_picks(policies: torch.Tensor, thetas: torch.Tensor, spec: GameSpec, *
                  threads: int | None = None, optimal: BestResponse | None = None) -> dict[str, RegretPick]:
     """For each criterion, ``argmin_p max_k regret[k, p]`` (``"minimax"``) or ``argmin_p mean_k
     regret[k, p]`` (``"mean"``) over the J-regret table of ``policies`` (P, S) at ``thetas`` (K, 2),
-    with SPEC.md's tie rule, without solving the whole table (branch and bound).
+    with docs/game.md's tie rule, without solving the whole table (branch and bound).
 
     Bounds: an exactly solved entry is its own bound; any other entry is bracketed by the first T
     terms of the performance-difference series and MacQueen's bounds on its rest

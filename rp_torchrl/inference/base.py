@@ -197,7 +197,7 @@ class FixedInference(TypeInference):
 class RandomInference(TypeInference):
     """Draws one theta per partner from a sampler (uniform on Theta by default) and keeps it.
 
-    With a best-response policy this is the Rand baseline of SPEC.md: a type drawn uniformly
+    With a best-response policy this is the Rand baseline of docs/game.md: a type drawn uniformly
     per run, acted on throughout.
     """
 

@@ -5,7 +5,7 @@ Uniform prior over grid points theta^1..theta^K (Theta_0.1 by default). After ob
 
     log p(theta^k | data) = sum_t log pi^x_{theta^k}(a_t | x_t)
 
-with pi^x the soft-Bellman policy (SPEC.md). Only the actions carry information about theta:
+with pi^x the soft-Bellman policy (docs/game.md). Only the actions carry information about theta:
 the moves ``x_{t+1} ~ P[a_t, x_t, .]`` do not depend on it. The table
 ``log pi^x_{theta^k}(a | c) = (Q(c, a) - V(c)) / tau`` is computed once, exactly in log space
 (no log of an underflowed probability), laid out as (C * A, K) so that the update of a whole

@@ -1,8 +1,8 @@
-"""Offline evaluation of inference modules on sampled episodes of x (x ignores y, SPEC.md).
+"""Offline evaluation of inference modules on sampled episodes of x (x ignores y, docs/game.md).
 
 * :func:`simulate_inference`: the paper's inference protocol without the joint environment:
   sample x's episodes for the true types and feed the same episodes to several modules.
-* :func:`inference_error`: ``|theta_e - theta_test|_2``, the figure SPEC.md reports.
+* :func:`inference_error`: ``|theta_e - theta_test|_2``, the figure docs/game.md reports.
 * :func:`partner_policy_distance`: how differently x would behave under an estimate, a
   distance that stays meaningful where theta itself is not identifiable.
 """

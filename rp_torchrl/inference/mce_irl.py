@@ -1,4 +1,4 @@
-"""Sequential MCE-IRL, the paper's inference module (SPEC.md, "Inference of theta").
+"""Sequential MCE-IRL, the paper's inference module (docs/game.md, "Inference of theta").
 
 One estimate per batch element. theta_1 = ``init`` (default (0, 0)); after episode e, with x's
 observed cells x_1..x_H of that episode (H = ``spec.horizon``)::
@@ -85,7 +85,7 @@ class MCEIRLInference(TypeInference):
 
     def observe(self, state: TensorDict, t: torch.Tensor, x_cell: torch.Tensor, x_action: torch.Tensor,
                 mask: torch.Tensor | None = None) -> TensorDict:
-        """``mu_hat += gamma^t phi(x_cell)`` (t is 0-based, so this is gamma^(t-1) of SPEC's t)."""
+        """``mu_hat += gamma^t phi(x_cell)`` (t is 0-based, so this is gamma^(t-1) of docs/game.md's t)."""
         check_trajectories(x_cell, x_action, self.spec.num_cells)
         mu_hat = state["mu_hat"]
         weight = self.spec.gamma ** t.to(device=mu_hat.device, dtype=torch.float64)

@@ -1,6 +1,6 @@
 """The one inference pass: x's episodes fed to one or several inference modules, estimates before every episode.
 
-SPEC.md's test phase seen from the inference side. Agent x ignores y, so its episodes can be
+docs/game.md's test phase seen from the inference side. Agent x ignores y, so its episodes can be
 drawn before anything acts on the estimates: every row is a fresh partner (each module back to
 its prior), and for episode e = 1..E every module emits theta_e (and its posterior, where asked),
 then takes in x's whole episode e (``start_episode``, the episode's steps, ``end_episode``).
@@ -130,7 +130,8 @@ def inference_pass(modules: Mapping[str, TypeInference], *, rows: int, episodes:
     if device is None:
         device = true_theta.device if true_theta is not None else torch.device("cpu")
     everyone = torch.ones(rows, dtype=torch.bool, device=device)
-    states = {name: m.new_partner(m.init_state(rows, device), everyone, true_theta, partner_keys) for name, m in modules.items()}
+    states = {name: m.new_partner(m.init_state(rows, device), everyone, true_theta, partner_keys)
+              for name, m in modules.items()}
 
     def emit(m: TypeInference, state: TensorDict) -> tuple[torch.Tensor, torch.Tensor | None]:
         if with_posterior and m.posterior_size is not None:

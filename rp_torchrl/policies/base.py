@@ -6,7 +6,7 @@ another in the same pipeline (GatheringEnv -> ThetaTransform -> policy) with no 
 
 Every policy also exposes :meth:`TypeConditionedPolicy.action_table`, the stationary policy
 ``s -> psi(s, theta)`` for given types as a (N, S) table of actions. The exact evaluator of the
-protocol (SPEC.md: theta_e is fixed within an episode) computes the expected total reward of an
+protocol (docs/game.md: theta_e is fixed within an episode) computes the expected total reward of an
 episode from that table, without sampling y's steps.
 """
 

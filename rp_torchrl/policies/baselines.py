@@ -1,4 +1,4 @@
-"""The reference and the non-adaptive baselines of SPEC.md.
+"""The reference and the non-adaptive baselines of docs/game.md.
 
 * Oracle / Rand: :class:`BestResponsePolicy`, the exact best response to whatever theta it is
   given. With the oracle inference (true theta) it is the Oracle; with a theta drawn uniformly
@@ -64,7 +64,7 @@ def fixed_candidate(criterion: str, spec: GameSpec | None = None, candidate_step
                     cache_dir=None, progress=None) -> FixedChoice:
     """FixedMM (``criterion="minimax"``: least worst-case regret) or FixedBest (``"mean"``: least
     mean regret), over the candidates Theta_candidate_step and the types Theta_type_step.
-    Scores within 1e-9 of the best tie and the lowest grid index wins (SPEC.md). The pick is that
+    Scores within 1e-9 of the best tie and the lowest grid index wins (docs/game.md). The pick is that
     of the full J-regret table, found by branch and bound (:func:`~rp_torchrl.game.tables.regret_picks`);
     both criteria are picked, and cached, together."""
     if criterion not in CRITERIA:

@@ -1,13 +1,13 @@
-"""AdaptDQN: one type-conditioned Q-network ``Q(s, theta_t, .)`` for every partner type (SPEC.md).
+"""AdaptDQN: one type-conditioned Q-network ``Q(s, theta_t, .)`` for every partner type (docs/game.md).
 
-The network reads the augmented observation of SPEC.md, one-hot(x) (25), one-hot(y) (25) and
+The network reads the augmented observation of docs/game.md, one-hot(x) (25), one-hot(y) (25) and
 theta_t (2), 52 floats, through hidden layers 64, 32, 16 with LeakyReLU(0.1) to a linear output of
 the 5 action values. It is built from TorchRL parts: :class:`torchrl.modules.MLP` for the network,
 :class:`~torchrl.modules.QValueActor` for the greedy action and
 :class:`~torchrl.modules.EGreedyModule` for exploration during training.
 
 The network may predict scaled values ``scale * Q`` (training uses ``scale = 1 - gamma``, which
-SPEC.md allows): a positive factor changes no greedy action.
+docs/game.md allows): a positive factor changes no greedy action.
 
 Training lives in :mod:`rp_torchrl.policies.dqn_training`; this module holds what a trained
 network needs at test time: :class:`AdaptDQNPolicy` and the checkpoint helpers.
@@ -28,8 +28,8 @@ from torchrl.modules import MLP, EGreedyModule, QValueActor, QValueModule
 from ..game.spec import NUM_ACTIONS, GameSpec
 from .base import TypeConditionedPolicy
 
-HIDDEN_SIZES: tuple[int, ...] = (64, 32, 16)  # SPEC.md
-NEGATIVE_SLOPE = 0.1  # SPEC.md: LeakyReLU(0.1)
+HIDDEN_SIZES: tuple[int, ...] = (64, 32, 16)  # docs/game.md
+NEGATIVE_SLOPE = 0.1  # docs/game.md: LeakyReLU(0.1)
 CHECKPOINT_FORMAT = "rp_torchrl.adapt_dqn/1"
 TABLE_ROWS = 4096  # (type, state) rows per block of action_table: the block's activations fit a core's L2 cache
 
@@ -54,7 +54,7 @@ def architecture(spec: GameSpec | None = None, hidden_sizes=HIDDEN_SIZES,
 
 def make_q_network(spec: GameSpec | None = None, hidden_sizes=HIDDEN_SIZES, negative_slope: float = NEGATIVE_SLOPE,
                    device: torch.device | str | None = None) -> MLP:
-    """The Q-network of SPEC.md: Linear layers 52 -> 64 -> 32 -> 16 -> 5, LeakyReLU(0.1) between, linear output."""
+    """The Q-network of docs/game.md: Linear layers 52 -> 64 -> 32 -> 16 -> 5, LeakyReLU(0.1) between, linear output."""
     arch = architecture(spec, hidden_sizes, negative_slope)
     return MLP(
         in_features=arch["in_features"],
@@ -134,7 +134,7 @@ def make_exploration_policy(actor: QValueActor, annealing_num_steps: int, eps_in
 
 
 class AdaptDQNPolicy(TypeConditionedPolicy):
-    """``psi(s, theta_t) = argmax_a Q(s, theta_t, a)`` of a trained network (SPEC.md, AdaptDQN at test time).
+    """``psi(s, theta_t) = argmax_a Q(s, theta_t, a)`` of a trained network (docs/game.md, AdaptDQN at test time).
 
     Reads ``observation_aug`` (the 52 inputs that :class:`~rp_torchrl.envs.ThetaTransform`
     writes) or, where it is absent, builds it from ``x_cell``, ``y_cell`` and ``theta_t``; writes

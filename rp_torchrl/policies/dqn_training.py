@@ -1,4 +1,4 @@
-"""Training of the AdaptDQN network (SPEC.md), in two modes that share everything but the target.
+"""Training of the AdaptDQN network (docs/game.md), in two modes that share everything but the target.
 
 Both modes run the same TorchRL pipeline: a batched :class:`~rp_torchrl.envs.GatheringEnv` whose
 every instance draws a new partner type theta_iter from Theta_0.25 at each reset
@@ -26,7 +26,6 @@ from pathlib import Path
 from typing import Any, Callable
 
 import torch
-from tensordict import TensorDictBase
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -35,7 +34,7 @@ from torchrl.objectives import DQNLoss, SoftUpdate
 
 from ..envs import GatheringEnv, GridTheta, ThetaTransform
 from ..game.spec import GameSpec, grid_points_per_side, theta_grid
-from ..game.tables import best_responses, cached, default_cache_dir
+from ..game.tables import best_responses, default_cache_dir
 from ..inference.base import OracleInference
 from .dqn import (CHECKPOINT_FORMAT, AdaptDQNPolicy, architecture, check_architecture, check_game,
                   load_checkpoint_file, make_exploration_policy, make_q_network, make_qvalue_actor)

@@ -1,4 +1,4 @@
-"""AdaptPool: a pool of best responses over a grid of types, nearest-neighbour pick (SPEC.md)."""
+"""AdaptPool: a pool of best responses over a grid of types, nearest-neighbour pick (docs/game.md)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from .base import TypeConditionedPolicy
 
 def nearest_grid_index(theta: torch.Tensor, points: torch.Tensor, tie_tol: float = 1e-12) -> torch.Tensor:
     """``argmin_k |theta - points[k]|_2`` per row; equidistant points (within ``tie_tol``) go to
-    the lowest index (SPEC.md: row-major, theta_1 outer, both ascending)."""
+    the lowest index (docs/game.md: row-major, theta_1 outer, both ascending)."""
     return first_argmin(torch.cdist(theta.to(points.dtype).reshape(-1, 2), points), tie_tol)
 
 

@@ -12,7 +12,7 @@ posterior ``p(theta_k | O)`` over a grid theta_1..theta_K (the grid of
 * rule ``"minimax"``: ``j* = argmin_j max_{k in C(p, level)} regret[k, j]``, with ``C`` the credible set
 
 where ``regret[k, j] = G_{theta_k}(pi*_{theta_k}) - G_{theta_k}(pi_j)`` is exact (G: the expected
-total reward of one episode, SPEC.md) and computed once per (spec, grid, candidates), cached on
+total reward of one episode, docs/game.md) and computed once per (spec, grid, candidates), cached on
 disk. Scores within 1e-9 of the best tie and the lowest candidate index wins.
 
 The choice is made once per episode (``update="episode"``, the default) or at every step
@@ -29,8 +29,7 @@ import math
 import torch
 from tensordict import TensorDictBase
 
-from ..game.mdp import gathering_mdp
-from ..game.solvers import TIE_TOL, episode_return, first_argmin
+from ..game.solvers import TIE_TOL, first_argmin
 from ..game.spec import GameSpec, check_theta, grid_points_per_side, theta_grid
 from ..game.tables import best_responses, regret_table
 from .base import TypeConditionedPolicy
