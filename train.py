@@ -17,21 +17,23 @@ from omegaconf import DictConfig
 
 from rp_torchrl.algos import check_policy
 from rp_torchrl.evaluation import check_compatible, run_protocol
-from rp_torchrl.run import check_config, finished_run, make_context, save_outputs
+from rp_torchrl.run import check_config, finished_run, make_context, refuse_bad_config, save_outputs
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig) -> dict:
-    # Every component is built (and checked) before any work starts.
-    check_config(cfg)
-    if (done := finished_run(cfg)) is not None:  # a sweep run again: keep the jobs that finished
-        return done
-    spec = instantiate(cfg.env)
-    # (_partial_: Hydra would turn the spec into a config if passed through instantiate itself)
-    inference = instantiate(cfg.inference, _partial_=True)(spec=spec)
-    protocol = instantiate(cfg.eval)
-    check_compatible(protocol.mode, inference)
-    ctx = make_context(cfg)
+    # Every component is built (and checked) before any work starts; a bad field stops the run here
+    # with one line that names it (no traceback).
+    with refuse_bad_config():
+        check_config(cfg)
+        if (done := finished_run(cfg)) is not None:  # a sweep run again: keep the jobs that finished
+            return done
+        spec = instantiate(cfg.env)
+        # (_partial_: Hydra would turn the spec into a config if passed through instantiate itself)
+        inference = instantiate(cfg.inference, _partial_=True)(spec=spec)
+        protocol = instantiate(cfg.eval)
+        check_compatible(protocol.mode, inference)
+        ctx = make_context(cfg)
 
     # Training phase: psi <- TRAINING(Theta_train)
     started = time.perf_counter()

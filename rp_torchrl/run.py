@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
+from hydra.errors import InstantiationException
 from omegaconf import DictConfig, OmegaConf
 
 from .evaluation.figures import save_run_figures
@@ -118,6 +121,41 @@ def finished_run(cfg: DictConfig) -> dict | None:
     return summary
 
 
+def provenance(cfg: DictConfig, ctx: RunContext) -> dict[str, Any]:
+    """What made a run: the package and its git commit (where the code is a git checkout), the versions
+    of Python, torch, torchrl and tensordict, the device, threads, seed and algo."""
+    import platform
+    import subprocess
+    from importlib import metadata
+
+    import tensordict
+    import torchrl
+
+    def version(package: str) -> str | None:
+        try:
+            return metadata.version(package)
+        except metadata.PackageNotFoundError:
+            return None
+
+    root = Path(__file__).resolve().parents[1]
+    commit = dirty = None
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                                timeout=10).stdout.strip() or None
+        if commit:
+            dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                                        capture_output=True, text=True, timeout=10).stdout.strip())
+    except (OSError, subprocess.SubprocessError):  # no git here: the versions still say what ran
+        pass
+    return {
+        "rp_torchrl": version("rp_torchrl"), "git_commit": commit, "git_dirty": dirty,
+        "python": platform.python_version(), "torch": torch.__version__, "torchrl": torchrl.__version__,
+        "tensordict": tensordict.__version__, "device": str(ctx.device), "threads": torch.get_num_threads(),
+        "seed": ctx.seed, "algo": str(cfg.algo.name), "inference": str(cfg.inference.get("_target_", "")),
+        "platform": platform.platform(), "cpu_cores": os.cpu_count(),
+    }
+
+
 def save_outputs(ctx: RunContext, name: str, results: ProtocolResults, extra: dict | None = None,
                  cfg: DictConfig | None = None) -> dict:
     """results.npz, summary.json, PNG figures (also sent to TensorBoard as images), then the resolved
@@ -135,6 +173,7 @@ def save_outputs(ctx: RunContext, name: str, results: ProtocolResults, extra: di
             ctx.logger.experiment.add_image(f"figures/{key}", image, dataformats="HWC")
     summary = json.loads((ctx.output_dir / "summary.json").read_text())
     if cfg is not None:
+        atomic_write_bytes(ctx.output_dir / "run.json", json.dumps(provenance(cfg, ctx), indent=2).encode())
         atomic_write_bytes(ctx.output_dir / RUN_CONFIG, resolved_config(cfg).encode())
     log.info("summary: %s", json.dumps(summary["at_episode"], indent=None))
     return summary
@@ -151,6 +190,25 @@ def check_device(device: str) -> torch.device:
     if kind == "cuda" and not torch.cuda.is_available():
         raise ValueError("device=cuda was asked for, but torch sees no GPU on this machine (use device=cpu)")
     return torch.device(device)
+
+
+class ConfigError(SystemExit):
+    """A bad config, reported as one paragraph on stderr (no traceback), exit status 2, before any work."""
+
+
+@contextmanager
+def refuse_bad_config():
+    """Turn the ValueError of a bad field (raised directly or inside a Hydra ``instantiate``) into a
+    :class:`ConfigError`: the user sees the field, its allowed values and what was given, not a traceback."""
+    try:
+        yield
+    except (ValueError, TypeError, InstantiationException) as error:
+        cause = error
+        while isinstance(cause, InstantiationException) and cause.__cause__ is not None:
+            cause = cause.__cause__
+        message = str(cause).strip().splitlines()
+        print(f"config error: {' '.join(line.strip() for line in message)}", file=sys.stderr, flush=True)
+        raise ConfigError(2) from None
 
 
 LOGGER_BACKENDS = ("tensorboard", "csv", "")
@@ -189,6 +247,7 @@ def make_context(cfg: DictConfig) -> RunContext:
     if logger is not None and backend == "tensorboard":
         logger.log_hparams(flat_hparams(cfg))
     cache_dir = Path(cfg.cache_dir).expanduser() if cfg.cache_dir else None
-    log.info("run folder %s, device %s, seed %d", output_dir, device, cfg.seed)
+    log.info("run folder %s, device %s, seed %d; the resolved config:\n%s", output_dir, device, cfg.seed,
+             resolved_config(cfg).rstrip())
     return RunContext(output_dir=output_dir, device=device, seed=cfg.seed, cache_dir=cache_dir, logger=logger,
                       progress=bool(cfg.progress))

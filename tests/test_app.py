@@ -125,6 +125,16 @@ def test_seeds_make_runs_reproducible(mode):
     (["eval.score_episodes=some"], "eval.score_episodes must be one of ('all', 'log')"),
     (["eval.episodes=20", "eval.score_episodes=[1,21]"], "a non-empty list of episodes in 1..20"),
     (["eval.mode=rollout", "eval.score_episodes=log"], "eval.score_episodes must be 'all' with eval.mode=rollout"),
+    (["env.size=1"], "env.size must be an integer >= 2"),
+    (["env.horizon=0"], "env.horizon must be an integer >= 1"),
+    (["env.tau=-1"], "env.tau must be a finite number > 0"),
+    (["env.move_success=1.5"], "env.move_success must be in [0, 1]"),
+    (["env.start_x=99"], "env.start_x must be a cell index in 0..24"),
+    (["eval.shard=5/4"], "eval.shard must be null or 'I/N'"),
+    (["eval.mode=rollout", "eval.shard=1/2"], "eval.shard needs eval.mode=exact"),
+    (["eval.mode=replay"], "eval.mode must be one of ('exact', 'rollout')"),
+    (["threads=0"], "threads must be null or an integer >= 1"),
+    (["inference=bayes", "inference.emit=median"], "inference.emit must be one of ('mean', 'map')"),
 ])
 def test_bad_config_is_refused_before_any_work(overrides, message):
     cfg = compose_config(*overrides)
@@ -138,6 +148,16 @@ def test_bad_config_is_refused_before_any_work(overrides, message):
 
         check_compatible(protocol.mode, inference)
     assert message in str(err.value)
+
+
+@pytest.mark.parametrize("override, message", [("eval.runs=0", "eval.runs must be an integer >= 1; got 0"),
+                                               ("env.gamma=1.5", "env.gamma must be in [0, 1); got 1.5"),
+                                               ("eval.shard=0/3", "eval.shard must be null or 'I/N'")])
+def test_a_bad_field_is_one_line_without_a_traceback(tmp_path, override, message):
+    proc = train(tmp_path, *TINY, override, check=False)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert f"config error: {message}" in proc.stderr and "Traceback" not in proc.stderr + proc.stdout
+    assert not (tmp_path / "run" / "results.npz").exists()
 
 
 def test_unknown_algo_and_bad_values_fail_on_the_command_line_without_writing_results(tmp_path):
@@ -309,5 +329,8 @@ def test_a_finished_run_is_kept_when_run_again_and_rerun_redoes_it(tmp_path):
     stamp = results.stat().st_mtime_ns
     train(tmp_path, *args, "seed=3")
     assert results.stat().st_mtime_ns != stamp
+    run = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert run["algo"] == "adaptpool_1" and run["seed"] == 3 and run["torch"] == torch.__version__
+    assert {"git_commit", "torchrl", "tensordict", "device", "threads", "rp_torchrl"} <= set(run)
     saved = (tmp_path / "run" / "run_config.yaml").read_text()
     assert "cache_dir: " + str(tmp_path / "cache") in saved and "${" not in saved  # resolved

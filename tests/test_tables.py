@@ -8,6 +8,8 @@ import os
 import pickle
 import threading
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -130,16 +132,16 @@ def test_the_key_holds_the_code_version(tmp_path, monkeypatch):
     assert len(calls) == 2
 
 
-def test_code_version_hashes_the_game_sources():
-    from pathlib import Path
-
-    import hashlib
-
-    h = hashlib.sha256()
-    for path in sorted(Path(tables.__file__).parent.glob("*.py")):
-        h.update(path.name.encode())
-        h.update(path.read_bytes())
-    assert tables.code_version() == h.hexdigest()[:16]
+def test_the_code_version_follows_the_code_not_its_documentation(tmp_path):
+    """An edit of what the game code computes changes the version; docstrings, comments and layout do not."""
+    module = tmp_path / "solver.py"
+    module.write_text('"""Solve."""\n\nTOL = 1e-9  # a tolerance\n\n\ndef f(x):\n    """Doc."""\n    return x * TOL\n')
+    before = tables.code_digest(tmp_path)
+    module.write_text('"""Solve, said otherwise."""\nTOL = 1e-9\ndef f(x):\n    """Other doc."""\n    return x * TOL\n')
+    assert tables.code_digest(tmp_path) == before
+    module.write_text('"""Solve."""\nTOL = 1e-8\ndef f(x):\n    return x * TOL\n')
+    assert tables.code_digest(tmp_path) != before
+    assert tables.code_version() == tables.code_digest(Path(tables.__file__).parent)
 
 
 @pytest.mark.parametrize("damage", ["truncate", "garbage", "empty"])

@@ -21,6 +21,7 @@ is reported with its path and recomputed.
 
 from __future__ import annotations
 
+import ast
 import fcntl
 import functools
 import hashlib
@@ -320,14 +321,32 @@ def default_cache_dir() -> Path:
 
 
 @functools.lru_cache(maxsize=1)
+@functools.lru_cache(maxsize=1)
 def code_version() -> str:
-    """sha256 of the sources of ``rp_torchrl/game/`` (every table depends on them): part of every
-    cache key, so an entry computed by other code is never served."""
+    """sha256 of the code of ``rp_torchrl/game/`` (every table depends on it): part of every cache key,
+    so an entry computed by other code is never served. The code is each module's syntax tree without
+    its docstrings (comments and layout are not in it), so editing documentation keeps the cache; any
+    change to what the code computes does not. Computed once per process, so one run uses one key."""
+    return code_digest(Path(__file__).parent)
+
+
+def code_digest(folder: Path) -> str:
+    """sha256 of the syntax trees (docstrings removed) of the ``*.py`` files of ``folder``, 16 hex digits."""
     h = hashlib.sha256()
-    for path in sorted(Path(__file__).parent.glob("*.py")):
+    for path in sorted(Path(folder).glob("*.py")):
         h.update(path.name.encode())
-        h.update(path.read_bytes())
+        h.update(ast.dump(_without_docstrings(ast.parse(path.read_bytes())), include_attributes=False).encode())
     return h.hexdigest()[:16]
+
+
+def _without_docstrings(tree: ast.Module) -> ast.Module:
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and node.body:
+            first = node.body[0]
+            if isinstance(first, ast.Expr) and isinstance(getattr(first, "value", None), ast.Constant) \
+                    and isinstance(first.value.value, str):
+                node.body = node.body[1:] or [ast.Pass()]
+    return tree
 
 
 def _digest(*parts) -> str:
