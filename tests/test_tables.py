@@ -276,3 +276,13 @@ def test_canonical_tables_have_the_same_returns_and_merge_equivalent_actions():
     mdps = gathering_mdp(torch.tensor([[0.3, -0.7]] * 6, dtype=torch.float64), spec)
     assert torch.equal(episode_return(mdps, canonical, spec.horizon), episode_return(mdps, tables, spec.horizon))
     torch.testing.assert_close(discounted_return(mdps, canonical), discounted_return(mdps, tables), rtol=0, atol=1e-9)
+
+
+def test_g_table_on_torch_threads_equals_the_one_thread_table():
+    """With several threads G's columns run on torch's threads (all types in one chunk): the same numbers."""
+    spec = GameSpec()
+    pool = best_responses(theta_grid(1.0), spec).policy
+    thetas = theta_grid(0.5)
+    one = value_table(pool, thetas, spec, "G", threads=1)
+    two = value_table(pool, thetas, spec, "G", threads=2)
+    assert torch.equal(one, two)

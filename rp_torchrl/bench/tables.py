@@ -75,7 +75,7 @@ def _g_table(ctx: BenchContext, spec: GameSpec, types: torch.Tensor) -> Figure:
     size = f"{len(types)} x {len(policies)}"
     return Figure(SECTION, "G table 441 x 81", seconds * scale, "s", "dense forward propagation (before)",
                   ref_seconds * ref_scale, target=30.0,
-                  note=(f"measured {size}{' (quick), scaled by pairs' if scale != 1 else ''}, {ctx.threads} worker "
+                  note=(f"measured {size}{' (quick), scaled by pairs' if scale != 1 else ''}, {ctx.threads} "
                         f"thread(s); baseline (1 torch thread) timed on {len(slice_types)} x {len(policies)} and "
                         f"scaled by pairs to 441 x 81; largest difference to it {error:.1e}"),
                   extra={"measured_seconds": seconds, "pairs": len(types) * len(policies), "max_abs_diff": error,

@@ -84,7 +84,14 @@ def value_table(policies: torch.Tensor, thetas: torch.Tensor, spec: GameSpec, me
 
     def compute() -> torch.Tensor:
         mdps = gathering_mdp(thetas, spec)
-        columns = parallel_map(lambda p: _column(mdps, policies[p], measure, spec), range(P), threads, progress)
+        workers = _threads(threads)
+        if measure == "G" and mdps.is_stencil and workers > 1:
+            # G's stencil steps are elementwise over (x, y, types): torch's own threads split each step of
+            # all K types at once faster than Python workers on separate columns (the GIL between short
+            # ops); the values are the same whatever the chunking (elementwise arithmetic per type)
+            columns = _columns_on_torch_threads(mdps, policies, spec, workers, progress)
+        else:
+            columns = parallel_map(lambda p: _column(mdps, policies[p], measure, spec), range(P), threads, progress)
         return torch.stack(columns, 1) if P else torch.empty(K, 0, dtype=torch.float64)
 
     return cached(f"{measure}_table", (spec.to_dict(), thetas, policies), compute, cache_dir,
@@ -143,6 +150,21 @@ def _column(mdps: FactoredMDP, table: torch.Tensor, measure: str, spec: GameSpec
         pi = policy_probs(table.expand(sub.batch_size, -1), sub.num_actions)
         out.append((sub.start * sub.solve(pi, sub.reward.to(torch.float64))).sum(-1))
     return torch.cat(out)
+
+
+def _columns_on_torch_threads(mdps: FactoredMDP, policies: torch.Tensor, spec: GameSpec, threads: int,
+                              progress: Progress | None) -> list[torch.Tensor]:
+    """G of each table at every MDP, one table at a time for all MDPs in one chunk, on ``threads`` torch threads."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        columns = []
+        for p, table in enumerate(policies):
+            columns.append(mdps.shared_policy_sums(table[None], spec.horizon, chunk=mdps.batch_size)[:, 0])
+            _report(progress, p + 1, len(policies))
+        return columns
+    finally:
+        torch.set_num_threads(previous)
 
 
 def _check_measure(measure: str) -> None:
