@@ -7,12 +7,16 @@ Each function builds agent y's adaptive policy psi for ``train.py``; configs sel
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 
 from .game.spec import GameSpec, grid_points_per_side
 from .policies.baselines import BestResponsePolicy, fixed_policy
 from .policies.base import TypeConditionedPolicy
+from .policies.dqn import AdaptDQNPolicy
+from .policies.dqn_training import AdaptDQNTrainer
 from .policies.pool import PoolPolicy
+from .policies.risk import RiskPoolPolicy
 from .run import RunContext
 
 log = logging.getLogger("rp_torchrl")
@@ -57,10 +61,6 @@ def adaptpool_posterior(rule: str = "risk", eps: float = 0.25, level: float = 0.
     worst regret over the credible set of mass ``level`` (``"minimax"``). The regret table over
     the posterior's grid (the inference module's: the configs pass ``inference.grid_step`` /
     ``grid_points``) is computed exactly once and cached in ``ctx.cache_dir``."""
-    import time
-
-    from .policies.risk import RiskPoolPolicy
-
     if grid_step is None and grid_points is None:
         raise ValueError(f"adaptpool_{rule} acts on a posterior over a grid: it needs inference=bayes "
                          "(the config reads the grid from inference.grid_step / inference.grid_points)")
@@ -88,9 +88,6 @@ def adaptdqn(target: str = "qstar", checkpoint: str | None = None, resume: bool 
     (network, optimiser, step), otherwise its network is evaluated as it is. The trained
     network, optimiser and step are saved as ``checkpoint.pt`` in the run folder.
     """
-    from .policies.dqn import AdaptDQNPolicy
-    from .policies.dqn_training import AdaptDQNTrainer
-
     if resume and checkpoint is None:
         raise ValueError("algo.train.resume=true needs a checkpoint to resume from: give "
                          "algo.train.checkpoint=<run folder>/checkpoint.pt (nothing to resume otherwise)")

@@ -17,6 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from .evaluation.figures import save_run_figures
 from .evaluation.results import ProtocolResults, atomic_write_bytes
+from .game.spec import grid_points_per_side
 
 log = logging.getLogger("rp_torchrl")
 
@@ -225,8 +226,6 @@ def check_config(cfg: DictConfig) -> torch.device:
     if cfg.logger.backend not in LOGGER_BACKENDS:
         raise ValueError(f"logger.backend must be one of {LOGGER_BACKENDS}; got {cfg.logger.backend!r}")
     if "eps" in cfg.algo:
-        from .game.spec import grid_points_per_side
-
         grid_points_per_side(cfg.algo.eps, "algo.eps")
     return device
 

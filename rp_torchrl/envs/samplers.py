@@ -1,45 +1,6 @@
-"""Distributions over Theta = [-1, 1]^2 from which partner types are drawn."""
+"""Distributions over Theta from which the env draws partner types: defined with the game
+(:mod:`rp_torchrl.game.theta_samplers`, so that inference modules can use them without importing the env)."""
 
-from __future__ import annotations
+from ..game.theta_samplers import GridTheta, ThetaSampler, UniformTheta
 
-import torch
-
-from ..game.spec import THETA_HIGH, THETA_LOW, theta_grid
-
-
-class ThetaSampler:
-    """Draws ``n`` types, shape (n, 2), float64, with the given generator."""
-
-    def __call__(self, n: int, generator: torch.Generator | None = None, device=None) -> torch.Tensor:
-        raise NotImplementedError
-
-
-class UniformTheta(ThetaSampler):
-    """Uniform on the box ``[low, high]^2`` (default: all of Theta)."""
-
-    def __init__(self, low: float = THETA_LOW, high: float = THETA_HIGH):
-        if not (THETA_LOW <= low < high <= THETA_HIGH):
-            raise ValueError(f"UniformTheta needs -1 <= low < high <= 1; got low={low!r}, high={high!r}")
-        self.low, self.high = float(low), float(high)
-
-    def __call__(self, n, generator=None, device=None):
-        u = torch.rand(n, 2, generator=generator, dtype=torch.float64, device=device)
-        return self.low + (self.high - self.low) * u
-
-    def __repr__(self):
-        return f"UniformTheta(low={self.low}, high={self.high})"
-
-
-class GridTheta(ThetaSampler):
-    """Uniform over the points of the grid Theta_step (e.g. Theta_0.25 for AdaptDQN training)."""
-
-    def __init__(self, step: float = 0.25):
-        self.step = step
-        self.points = theta_grid(step, name="theta_sampler.step")
-
-    def __call__(self, n, generator=None, device=None):
-        idx = torch.randint(len(self.points), (n,), generator=generator, device=device)
-        return self.points.to(device)[idx]
-
-    def __repr__(self):
-        return f"GridTheta(step={self.step})"
+__all__ = ["GridTheta", "ThetaSampler", "UniformTheta"]

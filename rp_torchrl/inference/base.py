@@ -24,6 +24,8 @@ from torch import nn
 
 from ..game.spec import NUM_ACTIONS, GameSpec, check_theta
 from ..game.streams import stream_generators
+from ..game.theta_samplers import UniformTheta
+from .run import given_episodes, inference_pass
 
 UPDATE_MODES = ("episode", "step")
 
@@ -147,8 +149,6 @@ class TypeInference(nn.Module):
         ``x_cells`` and ``x_actions`` are (N, E, T): x's cell at each step and the action it took.
         A thin wrapper of :func:`~rp_torchrl.inference.run.inference_pass` on given episodes.
         """
-        from .run import given_episodes, inference_pass
-
         if x_cells.ndim != 3:
             raise ValueError(f"x_cells must have shape (N, E, T); got {tuple(x_cells.shape)}")
         check_trajectories(x_cells, x_actions, self.spec.num_cells)
@@ -205,8 +205,6 @@ class RandomInference(TypeInference):
 
     def __init__(self, spec: GameSpec | None = None, sampler=None, seed: int = 0):
         super().__init__(spec)
-        from ..envs.samplers import UniformTheta
-
         self.sampler = sampler if sampler is not None else UniformTheta()
         self.seed = int(seed)
         self.generator = torch.Generator().manual_seed(self.seed)

@@ -19,14 +19,15 @@ then takes in x's whole episode e (``start_episode``, the episode's steps, ``end
 
 from __future__ import annotations
 
-from typing import Callable, Mapping
+from typing import TYPE_CHECKING, Callable, Mapping
 
 import torch
 from tensordict import TensorDict
 
 from ..game.sampling import PartnerSampler
 from ..game.streams import stream_generators
-from .base import TypeInference
+if TYPE_CHECKING:  # the pass only calls the modules' methods: no import of base at run time
+    from .base import TypeInference
 
 # draw(e, n): x's episodes e..e+n-1 (0-based) of every row, (x_cells, x_actions), each (N, n, T)
 Draw = Callable[[int, int], tuple[torch.Tensor, torch.Tensor]]
