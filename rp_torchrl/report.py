@@ -33,7 +33,8 @@ from omegaconf import OmegaConf
 
 # figures first: it picks matplotlib's file-only backend before pyplot is imported
 from .evaluation.figures import curve_figure, heatmap_figure, plt
-from .evaluation.results import DEFAULT_REPORT_EPISODES, ProtocolResults, atomic_write_bytes, merge_shards
+from .evaluation.results import DEFAULT_REPORT_EPISODES, ProtocolResults, merge_shards
+from .files import atomic_write_bytes
 
 log = logging.getLogger("rp_torchrl.report")
 

@@ -16,7 +16,8 @@ from hydra.errors import InstantiationException
 from omegaconf import DictConfig, OmegaConf
 
 from .evaluation.figures import save_run_figures
-from .evaluation.results import ProtocolResults, atomic_write_bytes
+from .evaluation.results import ProtocolResults
+from .files import atomic_write_bytes
 from .game.spec import grid_points_per_side
 
 log = logging.getLogger("rp_torchrl")

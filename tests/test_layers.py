@@ -1,6 +1,6 @@
 """The house: each package imports only from the layers below it, and no import hides inside a function.
 
-Layers, lowest first: ``game`` (the exact model), ``inference``, ``envs`` (TorchRL layers, which feed the
+Layers, lowest first: ``files`` (the atomic write), ``game`` (the exact model), ``inference``, ``envs`` (TorchRL layers, which feed the
 inference modules), ``policies``, ``evaluation``, then the app: ``run`` (a run's context and outputs), ``algos``
 (the training phase of each algorithm) and ``report``, and ``bench`` on top.
 """
@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "rp_torchrl"
-LAYERS = {"game": 0, "inference": 1, "envs": 2, "policies": 3, "evaluation": 4,
+LAYERS = {"files": -1, "game": 0, "inference": 1, "envs": 2, "policies": 3, "evaluation": 4,
           "run": 5, "algos": 6, "report": 6, "bench": 7}
 MODULES = sorted(p for p in PACKAGE.rglob("*.py"))
 

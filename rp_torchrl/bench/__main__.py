@@ -16,6 +16,7 @@ from pathlib import Path
 
 import torch
 
+from ..files import atomic_write_bytes
 from .core import BenchContext, Figure, machine_info
 
 # Section modules, run in this order; each has figures(ctx) -> list[Figure].
@@ -98,10 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n(bench took {machine['bench_seconds']} s{', --quick' if args.quick else ''})")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.json.with_name(args.json.name + ".tmp")
-        tmp.write_text(json.dumps({"machine": machine, "quick": args.quick,
-                                   "figures": [f.to_dict() for f in figures]}, indent=2))
-        tmp.replace(args.json)
+        atomic_write_bytes(args.json, json.dumps({"machine": machine, "quick": args.quick,
+                                                  "figures": [f.to_dict() for f in figures]}, indent=2).encode())
     return 0
 
 

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import io
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from ..files import atomic_write_bytes
 
 DEFAULT_REPORT_EPISODES = (1, 10, 100, 1000)
 
@@ -118,22 +119,6 @@ class ProtocolResults:
                    type_index=torch.from_numpy(data["type_index"]) if "type_index" in data else None,
                    grid_size=int(data["grid_size"]) if "grid_size" in data else None,
                    shard=(str(data["shard"]) or None) if "shard" in data else None)
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder, flushed to disk, then
-    renamed over ``path``: a reader (or a crash) sees the old file or the new one, never half of one."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def merge_shards(parts: list[ProtocolResults]) -> tuple[ProtocolResults, list[str]]:

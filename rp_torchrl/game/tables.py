@@ -35,6 +35,7 @@ from typing import Callable, Iterator, NamedTuple
 
 import torch
 
+from ..files import atomic_write
 from .mdp import FactoredMDP, gathering_mdp
 from .solvers import TIE_TOL, BestResponse, best_response, first_argmin, policy_probs
 from .spec import GameSpec, check_theta
@@ -444,28 +445,6 @@ def _load(path: Path, digest: str, expect) -> tuple[bool, object]:
     return True, entry["value"]
 
 
-def _write_atomic(path: Path, obj) -> None:
-    """Write to a temporary file in the same folder, flush and fsync it, then rename over ``path``."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    try:  # make the rename itself durable
-        fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    except OSError:
-        pass
-
-
 @contextmanager
 def _locked(lock_path: Path):
     """An exclusive fcntl lock on ``lock_path``, removed when released.
@@ -527,6 +506,6 @@ def cached(name: str, key: tuple, compute: Callable[[], object], cache_dir: str 
                 return value
         log.info("computing %s (cached in %s)", name, path.parent)
         value = compute()
-        _write_atomic(path, {"format": CACHE_FORMAT, "name": name, "key": digest, "sha256": checksum(value),
-                             "value": value})
+        entry = {"format": CACHE_FORMAT, "name": name, "key": digest, "sha256": checksum(value), "value": value}
+        atomic_write(path, lambda f: torch.save(entry, f))
         return value

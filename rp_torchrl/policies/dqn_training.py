@@ -20,7 +20,6 @@ and no greedy action changes.
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -33,6 +32,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.objectives import DQNLoss, SoftUpdate
 
 from ..envs import GatheringEnv, GridTheta, ThetaTransform
+from ..files import atomic_write
 from ..game.spec import GameSpec, grid_points_per_side, theta_grid
 from ..game.tables import best_responses, default_cache_dir
 from ..inference.base import OracleInference
@@ -443,18 +443,8 @@ class AdaptDQNTrainer:
         """``torch.save`` of :meth:`state_dict` to ``path`` (parent folders are created)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        # atomically: a crash while saving leaves the previous checkpoint, never half of one
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        try:
-            with open(tmp, "wb") as f:
-                torch.save(self.state_dict(), f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
-        return path
+        state = self.state_dict()
+        return atomic_write(path, lambda f: torch.save(state, f))  # a crash leaves the previous checkpoint
 
     def load_checkpoint(self, path: str | Path) -> None:
         """Restore network, optimiser, lr schedule and step; a checkpoint of another architecture
