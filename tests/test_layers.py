@@ -1,8 +1,10 @@
 """The house: each package imports only from the layers below it, and no import hides inside a function.
 
-Layers, lowest first: ``files`` (the atomic write), ``game`` (the exact model), ``inference``, ``envs`` (TorchRL layers, which feed the
-inference modules), ``policies``, ``evaluation``, then the app: ``run`` (a run's context and outputs), ``algos``
-(the training phase of each algorithm) and ``report``, and ``bench`` on top.
+Layers, lowest first: ``files`` (the atomic write) and ``stop`` (signals), ``game`` (the exact model),
+``inference``, ``envs`` (TorchRL layers, which feed the inference modules), ``policies``, ``training``
+(AdaptDQN's trainer), ``evaluation``, then the app: ``run`` (a run's context and outputs), ``algos`` (the
+training phase of each algorithm), ``report`` and ``theory`` (the paper's theorems on the game), and
+``bench`` on top.
 """
 
 import ast
@@ -11,8 +13,8 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "rp_torchrl"
-LAYERS = {"files": -1, "game": 0, "inference": 1, "envs": 2, "policies": 3, "evaluation": 4,
-          "run": 5, "algos": 6, "report": 6, "bench": 7}
+LAYERS = {"files": -1, "stop": -1, "game": 0, "inference": 1, "envs": 2, "policies": 3, "training": 4, "evaluation": 5,
+          "run": 6, "algos": 7, "report": 7, "theory": 7, "cli": 7, "bench": 8}
 MODULES = sorted(p for p in PACKAGE.rglob("*.py"))
 
 
