@@ -14,6 +14,12 @@ Keys (batch ``[B]``):
 * ``reward`` (B, 1): ``R(s_t)`` of the state before the move; ``done`` / ``truncated`` after
   ``spec.horizon`` steps (there are no terminal states).
 
+Partner models (docs/partners.md): with ``partner=`` a
+:class:`~rp_torchrl.game.partners.Population` (sliced to the env's test types, ``B = K * runs`` rows,
+row ``k * runs + r``), x's table and true type in each row's episode come from the population's bank,
+the one the exact evaluator and x's sampler read (its first reset is the partner's first episode; a
+table that changes between episodes is swapped in at the reset, ``new_partner`` staying false).
+
 Types: given at construction (fixed for every episode); given at reset through the input
 tensordict's ``theta`` (``env.reset(td, set_state=True)``, TorchRL's convention for a reset that
 honours a state; rows not being reset keep theirs); or else drawn from ``theta_sampler`` at
@@ -29,12 +35,15 @@ call on the env's generator, so a seed fixes every rollout.
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from ..game.kernels import joint_reward
+from ..game.partners import Population
 from ..game.sampling import kernel_move_table, partner_joint_law, partner_move_table
 from ..game.soft_bellman import soft_bellman_policy
 from ..game.spec import NUM_ACTIONS, GameSpec, check_theta
@@ -69,10 +78,11 @@ class GatheringEnv(EnvBase):
 
     def __init__(self, spec: GameSpec | None = None, batch_size: int = 1, theta=None,
                  theta_sampler: ThetaSampler | None = None, device="cpu", seed: int | None = None,
-                 dtype: torch.dtype = torch.float32):
+                 dtype: torch.dtype = torch.float32, partner: Population | None = None):
         if isinstance(batch_size, (tuple, list, torch.Size)):
             if len(batch_size) != 1:
-                raise ValueError(f"batch_size must be one integer >= 1 (GatheringEnv has one batch dimension); got {batch_size!r}")
+                raise ValueError("batch_size must be one integer >= 1 (GatheringEnv has one batch dimension); "
+                                 f"got {batch_size!r}")
             batch_size = batch_size[0]
         if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
             raise ValueError(f"batch_size must be an integer >= 1; got {batch_size!r}")
@@ -87,6 +97,7 @@ class GatheringEnv(EnvBase):
             if theta.shape != (B, 2):
                 raise ValueError(f"theta must have shape (2,) or (batch_size, 2) = ({B}, 2); got {tuple(theta.shape)}")
         self._fixed_theta = None if theta is None else theta.to(self.device).clone()
+        self._partner = None if partner is None else self._check_partner(partner, B, self._fixed_theta)
         self.theta_sampler = theta_sampler if theta_sampler is not None else UniformTheta()
 
         # Constant tables on the env's device.
@@ -116,6 +127,8 @@ class GatheringEnv(EnvBase):
         # y's reward R(x, y) per slot, flat, state-major: entry s * B + slot
         self._reward_flat = torch.zeros(C * C * B, dtype=dtype, device=self.device)
         self._has_theta = torch.zeros(B, dtype=torch.bool, device=self.device)
+        self._episode = torch.zeros(B, dtype=torch.long, device=self.device)  # each row's episode (partner=)
+        self._bank = torch.full((B,), -1, dtype=torch.long, device=self.device)  # each row's bank table (partner=)
         self._make_specs()
         self.set_seed(seed)
 
@@ -161,19 +174,66 @@ class GatheringEnv(EnvBase):
         C = self.game.num_cells
         return self._reward_flat.view(C, C, -1)[:, :, self._slot].permute(2, 0, 1)
 
-    def _assign_theta(self, rows: torch.Tensor, theta: torch.Tensor) -> None:
-        """Instances ``rows`` (bool mask (B,)) get the types ``theta`` (n, 2): x's soft-Bellman
-        policy, its move tables and y's reward table, each computed once per distinct type and
+    def _check_partner(self, partner: Population, B: int, theta: torch.Tensor | None) -> Population:
+        K = len(partner.first)
+        if B % K:
+            raise ValueError(f"partner: batch_size must be a multiple of the population's {K} test types "
+                             f"(rows k * runs + r); got {B}")
+        if partner.cells is not None:
+            raise ValueError("partner: a replayed x (partner=replay) cannot move in the env; use eval.mode=exact")
+        runs = B // K
+        if partner.switch is not None and partner.switch.shape[1] != runs:
+            raise ValueError(f"partner: the population has {partner.switch.shape[1]} runs per type; the env's "
+                             f"batch_size {B} gives {runs}")
+        types = partner.types.to(self.device, torch.float64).repeat_interleave(runs, 0)
+        if theta is not None and not torch.equal(theta, types):
+            raise ValueError("partner: theta must be None or the population's first types (one per row)")
+        self._runs = runs
+        return dataclasses.replace(partner, thetas=partner.thetas.to(self.device, torch.float64),
+                                   policies=partner.policies.to(self.device, torch.float64),
+                                   first=partner.first.to(self.device),
+                                   switch=None if partner.switch is None else partner.switch.to(self.device),
+                                   after=None if partner.after is None else partner.after.to(self.device))
+
+    def _partner_reset(self, rows: torch.Tensor) -> torch.Tensor:
+        """Rows ``rows`` (bool (B,)) begin an episode of their population partner: their first one at
+        the first reset, the next one after; a row whose table changes gets it. Returns the rows that
+        met a new partner (their first reset)."""
+        first = rows & ~self._has_theta
+        self._episode = torch.where(first, 0, torch.where(rows, self._episode + 1, self._episode))
+        partner = self._partner
+        bank = partner.first.repeat_interleave(self._runs)  # (B,) each row's table now
+        if not partner.stationary:
+            bank = torch.where(self._episode >= partner.switch.reshape(-1), partner.after.reshape(-1), bank)
+        change = rows & (bank != self._bank)
+        if change.any():
+            which = bank[change]
+            self._assign_theta(change, partner.thetas[which], partner.policies[which], which)
+            self._bank = torch.where(change, bank, self._bank)
+        return first
+
+    def _assign_theta(self, rows: torch.Tensor, theta: torch.Tensor, policy: torch.Tensor | None = None,
+                      keys: torch.Tensor | None = None) -> None:
+        """Instances ``rows`` (bool mask (B,)) get the types ``theta`` (n, 2): x's policy (``policy``
+        (n, C, A) where given, rows with equal ``keys`` (n,) sharing one; else the soft-Bellman policy of
+        the type), its move tables and y's reward table, each computed once per distinct type and
         stored in a slot that no other instance uses."""
         theta = theta.to(device=self.device, dtype=torch.float64)
         index = rows.nonzero()[:, 0]  # (n,)
-        distinct, which = torch.unique(theta, dim=0, return_inverse=True)  # (n', 2), (n,)
+        if policy is None:
+            distinct, which = torch.unique(theta, dim=0, return_inverse=True)  # (n', 2), (n,)
+        else:
+            _, which = torch.unique(keys, return_inverse=True)  # (n,)
+            lead = torch.full((int(which.max()) + 1,), len(which), dtype=torch.long, device=self.device)
+            lead = lead.scatter_reduce(0, which, torch.arange(len(which), device=self.device), "amin")  # (n',)
+            distinct, policy = theta[lead], policy[lead]
         B, C, n = self.batch_size[0], self.game.num_cells, len(distinct)
         # free slots: those no instance keeps (n' <= n of them at least, the rows' own included)
         in_use = torch.zeros(B, dtype=torch.bool, device=self.device)
         in_use[self._slot[~rows]] = True
         slots = (~in_use).nonzero()[:n, 0]  # (n',), lowest first: a compact bank
-        policy = soft_bellman_policy(distinct, self.game).policy  # (n', C, A)
+        if policy is None:
+            policy = soft_bellman_policy(distinct, self.game).policy  # (n', C, A)
         cells = torch.arange(C, device=self.device)[:, None]
         self._x_moves.set_laws((cells * B + slots).reshape(-1), partner_joint_law(policy, self.game))
         reward = joint_reward(distinct, self.game).to(self.obs_dtype).reshape(n, C * C)  # (n', C * C)
@@ -204,6 +264,8 @@ class GatheringEnv(EnvBase):
             theta = check_theta(given.to(torch.float64), "theta").reshape(B, 2)
             self._assign_theta(rows, theta[rows])
             new_partner = rows.clone()
+        elif self._partner is not None:
+            new_partner = self._partner_reset(rows)
         elif self._fixed_theta is not None:
             first = rows & ~self._has_theta
             if first.any():

@@ -181,7 +181,8 @@ def _reachable(P: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 def _check_policy(policy: torch.Tensor, spec: GameSpec) -> None:
     C = spec.num_cells
     if policy.ndim != 3 or policy.shape[1:] != (C, NUM_ACTIONS):
-        raise ValueError(f"policy must have shape (N, {C}, {NUM_ACTIONS}) (one x policy per row); got {tuple(policy.shape)}")
+        raise ValueError(f"policy must have shape (N, {C}, {NUM_ACTIONS}) (one x policy per row); "
+                         f"got {tuple(policy.shape)}")
 
 
 def partner_joint_law(policy: torch.Tensor, spec: GameSpec) -> torch.Tensor:
@@ -250,8 +251,8 @@ class PartnerSampler:
         self.moves = partner_move_table(policy, spec)
         self.num_types = policy.shape[0]
 
-    def sample(self, types: torch.Tensor, generator: torch.Generator | None = None, start: int | torch.Tensor | None = None,
-               horizon: int | None = None, dtype: torch.dtype = torch.long,
+    def sample(self, types: torch.Tensor, generator: torch.Generator | None = None,
+               start: int | torch.Tensor | None = None, horizon: int | None = None, dtype: torch.dtype = torch.long,
                uniforms: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """One episode per row of ``types`` (N,) (type indices): ``(x_cells, x_actions)``, (N, T).
 
@@ -268,7 +269,8 @@ class PartnerSampler:
         N = types.shape[0]
         x = torch.as_tensor(spec.start_x if start is None else start, dtype=torch.long, device=self.device).expand(N)
         if x.numel() and (x.min() < 0 or x.max() >= C):
-            raise ValueError(f"start must be cell indices in 0..{C - 1}; got values in {x.min().item()}..{x.max().item()}")
+            raise ValueError(f"start must be cell indices in 0..{C - 1}; "
+                             f"got values in {x.min().item()}..{x.max().item()}")
         moves = self.moves
         offset = moves.row_offset(x * self.num_types + types.to(self.device).long())  # (N,) the walkers' rows
         label, cell = moves.table("label", dtype), moves.table("cell", dtype)

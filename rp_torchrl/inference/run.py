@@ -14,7 +14,8 @@ then takes in x's whole episode e (``start_episode``, the episode's steps, ``end
 :func:`inference_pass` is the loop that the exact evaluator (:mod:`rp_torchrl.evaluation.protocol`),
 :func:`~rp_torchrl.inference.evaluation.simulate_inference` and
 :meth:`~rp_torchrl.inference.TypeInference.infer` share; :func:`sampled_episodes` and
-:func:`given_episodes` are its two sources of episodes.
+:func:`given_episodes` are its two sources of episodes; :func:`population_episodes` picks the source
+a partner model's population calls for (docs/partners.md).
 """
 
 from __future__ import annotations
@@ -24,7 +25,9 @@ from typing import TYPE_CHECKING, Callable, Mapping
 import torch
 from tensordict import TensorDict
 
+from ..game.partners import Population
 from ..game.sampling import PartnerSampler
+from ..game.spec import GameSpec
 from ..game.streams import stream_generators
 if TYPE_CHECKING:  # the pass only calls the modules' methods: no import of base at run time
     from .base import TypeInference
@@ -55,7 +58,7 @@ def sampled_episodes(sampler: PartnerSampler, type_idx: torch.Tensor, generator:
 
 
 def streamed_episodes(sampler: PartnerSampler, type_idx: torch.Tensor, *, type_keys: torch.Tensor, runs: int,
-                      seed: int) -> Draw:
+                      seed: int, schedule: Callable[[int, int], torch.Tensor] | None = None) -> Draw:
     """Episodes of x whose randomness belongs to each test type, not to the batch.
 
     The rows are ``runs`` partners per type, type-major (row ``k * runs + r`` has type
@@ -64,6 +67,10 @@ def streamed_episodes(sampler: PartnerSampler, type_idx: torch.Tensor, *, type_k
     episode, in order, one (T, runs) block of uniforms. A row's episodes thus depend on its type's key, its run
     and the episode only, not on which other types share the batch nor on how many episodes a
     draw fetches: the shards of a protocol (``eval.shard``) give the rows of the whole run exactly.
+
+    ``schedule(e, n)``, where given, names the sampler's policy of every row in episodes e..e+n-1,
+    (K * runs, n), instead of ``type_idx`` (a partner whose table changes between episodes:
+    :meth:`~rp_torchrl.game.partners.Population.bank_index`); the uniforms are the same.
     """
     K, R, T = len(type_keys), int(runs), sampler.spec.horizon
     if type_idx.shape[0] != K * R:
@@ -79,8 +86,12 @@ def streamed_episodes(sampler: PartnerSampler, type_idx: torch.Tensor, *, type_k
         for k, generator in enumerate(generators):
             for j in range(n):
                 uniforms[:, k, j] = torch.rand(T, R, generator=generator, dtype=torch.float64, device=device)
-        rows = torch.arange(K, device=device).repeat_interleave(n * R)  # the type of each sampled row
-        cells, actions = sampler.sample(type_idx[rows * R], dtype=dtype, uniforms=uniforms.view(T, K * n * R))
+        if schedule is None:
+            rows = torch.arange(K, device=device).repeat_interleave(n * R)  # the type of each sampled row
+            types = type_idx[rows * R]
+        else:  # sampled row (k * n + j) * R + r plays the table of partner k * R + r in episode e + j
+            types = schedule(e, n).to(device).view(K, R, n).transpose(1, 2).reshape(-1)
+        cells, actions = sampler.sample(types, dtype=dtype, uniforms=uniforms.view(T, K * n * R))
         # back to the pass's layout, partner-major: row k * R + r, episode j (a copy of one byte a step)
         return tuple(x.view(K, n, R, -1).transpose(1, 2).reshape(K * R, n, -1) for x in (cells, actions))
 
@@ -90,6 +101,32 @@ def streamed_episodes(sampler: PartnerSampler, type_idx: torch.Tensor, *, type_k
 def given_episodes(x_cells: torch.Tensor, x_actions: torch.Tensor) -> Draw:
     """Episodes already at hand, (N, E, T) each."""
     return lambda e, n: (x_cells[:, e:e + n], x_actions[:, e:e + n])
+
+
+def population_episodes(population: Population, spec: GameSpec, *, type_keys: torch.Tensor, runs: int,
+                        seed: int) -> Draw:
+    """x's episodes for the protocol's partners, rows ``k * runs + r``, as its partner model says
+    (:class:`~rp_torchrl.game.partners.Population`, already sliced to the test types ``type_keys``):
+
+    * replayed episodes (``partner=replay``) as they are;
+    * stationary tables: :func:`streamed_episodes` from a sampler of each type's table (for the default
+      partner exactly the protocol's former draw);
+    * tables that change between episodes: :func:`streamed_episodes` over the whole bank with the
+      population's schedule (the same uniforms: only the table each draw reads changes).
+    """
+    K = len(population.first)
+    if population.cells is not None:
+        N = K * runs
+        return given_episodes(population.cells.reshape(N, *population.cells.shape[2:]),
+                              population.actions.reshape(N, *population.actions.shape[2:]))
+    device = population.first.device
+    if population.stationary:
+        type_idx = torch.arange(K, device=device).repeat_interleave(runs)
+        return streamed_episodes(PartnerSampler(population.policies[population.first], spec), type_idx,
+                                 type_keys=type_keys, runs=runs, seed=seed)
+    first = population.first.repeat_interleave(runs)
+    return streamed_episodes(PartnerSampler(population.policies, spec), first, type_keys=type_keys, runs=runs,
+                             seed=seed, schedule=lambda e, n: population.bank_index(e, n, runs))
 
 
 def _emitted(theta: torch.Tensor, posterior: torch.Tensor | None) -> TensorDict:

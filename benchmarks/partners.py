@@ -1,0 +1,120 @@
+"""Regret of agent y's policies against partners beyond the inference's model (docs/partners.md).
+
+For each partner population (x's true policy tables: rp_torchrl.game.partners) and each agent (a
+policy with its inference module), the exact protocol scored per segment
+(:func:`rp_torchrl.evaluation.returns.segment_protocol`: for a stationary partner it is
+``run_protocol``'s exact mode), the regret measured against the best response to x's *true* table.
+Printed (and written as JSON): the worst case over the test types and the mean of the run-mean regret
+at the chosen episodes.
+
+    python benchmarks/partners.py                                  # reduced: Theta_0.5 x 3 runs x 100 episodes
+    python benchmarks/partners.py --type-step 0.1 --runs 10 --episodes 1000 --out outputs/partners_paper.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from rp_torchrl.evaluation.returns import segment_protocol  # noqa: E402
+from rp_torchrl.game import GameSpec  # noqa: E402
+from rp_torchrl.game.partners import (EpsilonOptimalPartner, OffGridPartner, SoftBellmanPartner,  # noqa: E402
+                                      SwitchingPartner)
+from rp_torchrl.game.tables import default_cache_dir  # noqa: E402
+from rp_torchrl.inference import BayesInference, FixedInference, MCEIRLInference, OracleInference  # noqa: E402
+from rp_torchrl.inference.bayes_tau import BayesTauInference  # noqa: E402
+from rp_torchrl.policies import BestResponsePolicy, PoolPolicy  # noqa: E402
+from rp_torchrl.policies.baselines import fixed_policy  # noqa: E402
+from rp_torchrl.policies.risk import RiskPoolPolicy  # noqa: E402
+
+
+def populations(switch_episode: int) -> dict:
+    """The partner populations of the table: the model itself, then x beyond it."""
+    return {
+        "model (tau 1)": SoftBellmanPartner(),
+        "tau 0.1": SoftBellmanPartner(tau=0.1), "tau 0.3": SoftBellmanPartner(tau=0.3),
+        "tau 3": SoftBellmanPartner(tau=3.0), "tau 10": SoftBellmanPartner(tau=10.0),
+        "eps 0.1": EpsilonOptimalPartner(epsilon=0.1), "eps 0.3": EpsilonOptimalPartner(epsilon=0.3),
+        "off-grid": OffGridPartner(seed=0),
+        f"switch at {switch_episode}": SwitchingPartner(switch_episode=switch_episode, seed=0),
+    }
+
+
+def agents(spec: GameSpec, cache_dir, hazard: float) -> dict:
+    """name -> (policy, a function making its inference module)."""
+    risk = RiskPoolPolicy.from_grids(0.1, eps=0.25, spec=spec, cache_dir=cache_dir)
+    return {
+        "FixedBest": (fixed_policy("mean", spec, cache_dir=cache_dir), lambda: FixedInference(spec)),
+        "AdaptPool_0.25 + MCE-IRL": (PoolPolicy.from_grid(0.25, spec, cache_dir=cache_dir),
+                                     lambda: MCEIRLInference(spec)),
+        "adaptpool_risk + bayes": (risk, lambda: BayesInference(spec)),
+        "adaptpool_risk + bayes_tau": (risk, lambda: BayesTauInference(spec)),
+        f"adaptpool_risk + bayes_tau (hazard {hazard})": (risk, lambda: BayesTauInference(spec, hazard=hazard)),
+        "Oracle (true theta, model's pi*)": (BestResponsePolicy(spec), lambda: OracleInference(spec)),
+    }
+
+
+def regret_figures(regret: torch.Tensor, episodes: list[int]) -> dict:
+    """Worst case over types and mean of the run-mean regret (K, R, E) at the given 1-based episodes."""
+    per_type = regret.mean(1)  # (K, E)
+    return {str(e): {"worst": float(per_type[:, e - 1].max()), "mean": float(per_type[:, e - 1].mean())}
+            for e in episodes}
+
+
+def markdown(results: dict, episode: int) -> str:
+    """One table: agents by populations, ``worst / mean`` regret at ``episode``."""
+    names = list(next(iter(results.values())))
+    lines = [f"| agent (episode {episode}: worst / mean) | " + " | ".join(results) + " |",
+             "| --- |" + " ---: |" * len(results)]
+    for agent in names:
+        cells = [f"{r[agent][str(episode)]['worst']:.1f} / {r[agent][str(episode)]['mean']:.1f}"
+                 for r in results.values()]
+        lines.append(f"| {agent} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--type-step", type=float, default=0.5)
+    parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--report", type=int, nargs="+", default=[10, 100], help="episodes to report")
+    parser.add_argument("--switch-episode", type=int, default=50)
+    parser.add_argument("--hazard", type=float, default=0.05, help="bayes_tau's forgetting rate (one agent)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=Path("outputs/partners.json"))
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    spec, cache_dir = GameSpec(), default_cache_dir()
+    started = time.perf_counter()
+    table = agents(spec, cache_dir, args.hazard)
+    results = {}
+    for label, partner in populations(args.switch_episode).items():
+        results[label] = {}
+        for name, (policy, make_inference) in table.items():
+            res = segment_protocol(policy, make_inference(), spec, partner=partner, type_step=args.type_step,
+                                   runs=args.runs, episodes=args.episodes, seed=args.seed, cache_dir=cache_dir)
+            results[label][name] = regret_figures(res.regret, args.report)
+            print(f"{label:>16} | {name:<45} | " + " | ".join(
+                f"ep {e}: {v['worst']:7.2f} / {v['mean']:6.2f}" for e, v in results[label][name].items()), flush=True)
+    seconds = time.perf_counter() - started
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"protocol": {"type_step": args.type_step, "runs": args.runs,
+                                                 "episodes": args.episodes, "seed": args.seed,
+                                                 "switch_episode": args.switch_episode, "hazard": args.hazard},
+                                    "seconds": round(seconds, 1), "regret": results}, indent=2))
+    for e in args.report:
+        print("\n" + markdown(results, e))
+    print(f"\n{seconds:.0f} s; written to {args.out}")
+
+
+if __name__ == "__main__":
+    main()

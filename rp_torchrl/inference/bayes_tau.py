@@ -1,0 +1,229 @@
+"""Robust Bayesian inference over a joint grid of (theta, tau), with optional forgetting (docs/partners.md).
+
+:class:`~rp_torchrl.inference.BayesInference` assumes x is soft-Bellman with the temperature ``env.tau``;
+a partner more or less rational than that (docs/partners.md) makes its posterior overconfident about
+the wrong types. This module keeps the posterior over the joint grid theta^k x tau_l (K x L points,
+uniform prior), from the same observations::
+
+    log p(theta^k, tau_l | data) = sum_t log pi^x_{theta^k, tau_l}(a_t | x_t) + const
+
+and emits the posterior mean of theta (its marginal over tau); the marginal posterior over theta,
+``p(theta^k | data) = sum_l p(theta^k, tau_l | data)``, is its ``posterior`` (the grid and size the
+posterior-reading policies check: ``adaptpool_risk`` works unchanged).
+
+With ``hazard`` h > 0 the posterior forgets, for partners that change type (``partner=switching``):
+after each episode it is mixed toward the prior, ``p <- (1 - h) p + h / (K L)``, the constant-hazard
+change-point prior of Bayesian online change-point detection collapsed to one run-length (a partner
+that may have been replaced by a fresh draw from the prior with probability h between episodes).
+
+Scale: (theta, tau) and (c theta, c tau) give x the same policy (Q and V scale by c), so the joint
+posterior has ridges along theta / tau = const; a pair is identifiable only where its scaled copies
+leave the joint grid (docs/partners.md).
+
+The table ``log pi`` (C * A, K * L), column ``k * L + l``, is built once per (spec, grid, taus) and
+shared by every instance in the process; an episode's update is one (N, C*A) @ (C*A, K*L) matmul
+of its (cell, action) counts, as in :mod:`rp_torchrl.inference.bayes`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import torch
+from tensordict import TensorDict
+
+from ..game.solvers import first_argmin
+from ..game.spec import NUM_ACTIONS, GameSpec, theta_grid
+from .base import UPDATE_MODES, TypeInference, check_trajectories
+from .bayes import EMIT_MODES, MAP_TIE_TOL, check_grid_points, partner_log_policy
+
+#: rows x joint grid points of one block of the chunked updates: ~32 MB of float64
+ROW_BLOCK_ELEMENTS = 1 << 22
+
+
+def tau_grid(taus=None, tau_min: float = 0.1, tau_max: float = 10.0, tau_count: int = 9) -> torch.Tensor:
+    """The temperatures of the joint grid, (L,) float64: ``taus`` as given (distinct, finite, > 0), or
+    ``tau_count`` values log-spaced from ``tau_min`` to ``tau_max`` (both included)."""
+    if taus is not None:
+        values = [float(t) if isinstance(t, (int, float)) and not isinstance(t, bool) else math.nan for t in taus]
+        if not values or not all(math.isfinite(t) and t > 0 for t in values) or len(set(values)) != len(values):
+            raise ValueError("inference.taus must be null or a non-empty list of distinct finite numbers > 0; "
+                             f"got {taus!r}")
+        return torch.tensor(values, dtype=torch.float64)
+    for name, value in (("inference.tau_min", tau_min), ("inference.tau_max", tau_max)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            raise ValueError(f"{name} must be a finite number > 0; got {value!r}")
+    if isinstance(tau_count, bool) or not isinstance(tau_count, int) or tau_count < 1:
+        raise ValueError(f"inference.tau_count must be an integer >= 1; got {tau_count!r}")
+    if tau_count > 1 and not tau_min < tau_max:
+        raise ValueError(f"inference.tau_min must be below inference.tau_max; got {tau_min!r} and {tau_max!r}")
+    if tau_count == 1:
+        return torch.tensor([float(tau_min)], dtype=torch.float64)
+    return torch.logspace(math.log10(tau_min), math.log10(tau_max), tau_count, dtype=torch.float64)
+
+
+@functools.lru_cache(maxsize=4)
+def _joint_table(spec: GameSpec, grid: tuple[float, ...], taus: tuple[float, ...]) -> torch.Tensor:
+    points = torch.tensor(grid, dtype=torch.float64).view(-1, 2)
+    per_tau = [partner_log_policy(points, dataclasses.replace(spec, tau=t)) for t in taus]  # L x (K, C, A)
+    joint = torch.stack(per_tau, 1)  # (K, L, C, A)
+    K, L, C, A = joint.shape
+    return joint.permute(2, 3, 0, 1).reshape(C * A, K * L).contiguous()
+
+
+def joint_log_likelihood_table(grid: torch.Tensor, taus: torch.Tensor, spec: GameSpec) -> torch.Tensor:
+    """``log pi^x_{theta^k, tau_l}(a | c)``, row ``c * A + a``, column ``k * L + l``: (C * A, K * L)."""
+    return _joint_table(spec, tuple(grid.reshape(-1).tolist()), tuple(taus.tolist())).clone()
+
+
+class BayesTauInference(TypeInference):
+    """Posterior over the joint grid of (theta, tau) from x's actions; see the module docstring.
+
+    Args:
+        spec: the game (its ``tau`` is not used: the grid's temperatures are).
+        grid_step / grid_points: the theta grid, as :class:`~rp_torchrl.inference.BayesInference`'s.
+        taus: explicit temperatures; else ``tau_count`` log-spaced from ``tau_min`` to ``tau_max``.
+        hazard: forgetting rate in [0, 1): the posterior is mixed toward the prior by ``hazard`` after
+            every episode (0: the exact posterior of a stationary partner).
+        update_every: "episode" or "step" (rollout mode).
+        emit: "mean" (posterior mean of theta) or "map" (theta of the highest marginal posterior).
+
+    State (TensorDict, batch [N]): ``log_weight`` (N, K * L), the unnormalised log posterior of the
+    data taken in, and ``counts`` (N, C * A) of the episode in progress not yet taken in.
+
+    Examples:
+        >>> module = BayesTauInference(GameSpec(), grid_step=0.5, taus=[0.3, 1.0, 3.0])
+        >>> module.posterior_size, module.joint_size  # (25, 75)
+        >>> estimates = module.infer(x_cells, x_actions)  # (N, E + 1, 2): the posterior mean of theta
+    """
+
+    def __init__(self, spec: GameSpec | None = None, grid_step: float = 0.1, grid_points=None, taus=None,
+                 tau_min: float = 0.1, tau_max: float = 10.0, tau_count: int = 9, hazard: float = 0.0,
+                 update_every: str = "episode", emit: str = "mean"):
+        super().__init__(spec)
+        if update_every not in UPDATE_MODES:
+            raise ValueError(f"inference.update_every must be one of {UPDATE_MODES}; got {update_every!r}")
+        if emit not in EMIT_MODES:
+            raise ValueError(f"inference.emit must be one of {EMIT_MODES}; got {emit!r}")
+        if isinstance(hazard, bool) or not isinstance(hazard, (int, float)) or not 0.0 <= hazard < 1.0:
+            raise ValueError(f"inference.hazard must be a number in [0, 1); got {hazard!r}")
+        self.update_every, self.emit, self.hazard = update_every, emit, float(hazard)
+        grid = (theta_grid(grid_step, name="inference.grid_step") if grid_points is None
+                else check_grid_points(grid_points))
+        taus = tau_grid(taus, tau_min, tau_max, tau_count)
+        self.posterior_size, self.num_taus = grid.shape[0], len(taus)
+        self.joint_size = self.posterior_size * self.num_taus
+        self.register_buffer("grid", grid)  # (K, 2)
+        self.register_buffer("taus", taus)  # (L,)
+        self.register_buffer("log_likelihood_table", joint_log_likelihood_table(grid, taus, self.spec))  # (CA, K L)
+
+    def extra_repr(self) -> str:
+        return (f"K={self.posterior_size}, L={self.num_taus}, hazard={self.hazard}, "
+                f"update_every={self.update_every!r}, emit={self.emit!r}")
+
+    # --- state ---------------------------------------------------------------
+    def init_state(self, batch_size: int, device=None) -> TensorDict:
+        CA = self.log_likelihood_table.shape[0]
+        return TensorDict(log_weight=torch.zeros(batch_size, self.joint_size, dtype=torch.float64, device=device),
+                          counts=torch.zeros(batch_size, CA, dtype=torch.float64, device=device),
+                          batch_size=[batch_size], device=device)
+
+    def start_episode(self, state: TensorDict, mask: torch.Tensor) -> TensorDict:
+        state["counts"][mask] = 0.0
+        return state
+
+    def observe(self, state: TensorDict, t: torch.Tensor, x_cell: torch.Tensor, x_action: torch.Tensor,
+                mask: torch.Tensor | None = None) -> TensorDict:
+        """Take in one step: now ("step") or at the episode's end ("episode")."""
+        check_trajectories(x_cell, x_action, self.spec.num_cells)
+        log_weight = state["log_weight"]
+        pair = x_cell.to(log_weight.device).long() * NUM_ACTIONS + x_action.to(log_weight.device).long()
+        weight = torch.ones(pair.shape[0], dtype=torch.float64, device=log_weight.device)
+        if mask is not None:
+            weight = weight * mask.reshape(-1).to(weight)
+        if self.update_every == "step":
+            log_weight += weight[:, None] * self.log_likelihood_table.to(log_weight.device)[pair]
+        else:
+            state["counts"].scatter_add_(1, pair[:, None], weight[:, None])
+        return state
+
+    def end_episode(self, state: TensorDict, mask: torch.Tensor) -> TensorDict:
+        rows = mask.reshape(-1).nonzero()[:, 0]
+        if len(rows):
+            counts = state["counts"][rows]
+            log_weight = state["log_weight"][rows] + counts @ self.log_likelihood_table.to(counts.device)
+            state["log_weight"][rows] = self._forget(log_weight)
+            state["counts"][rows] = 0.0
+        return state
+
+    def _forget(self, log_weight: torch.Tensor) -> torch.Tensor:
+        """The between-episodes mixing toward the uniform prior (identity for hazard 0): the result is a
+        normalised log posterior, ``log((1 - h) softmax(w) + h / (K L))``."""
+        if self.hazard == 0.0:
+            return log_weight
+        log_post = torch.log_softmax(log_weight, dim=-1)
+        return torch.logaddexp(log_post + math.log1p(-self.hazard),
+                               torch.full_like(log_post, math.log(self.hazard / self.joint_size)))
+
+    def run_episodes(self, state: TensorDict, x_cells: torch.Tensor, x_actions: torch.Tensor, *,
+                     with_posterior: bool = False) -> tuple[TensorDict, torch.Tensor, torch.Tensor | None]:
+        """n whole episodes per row (N, n, T), in episode order: the same sums as n calls of
+        ``end_episode``, in blocks of rows (the joint grid is L times the theta grid)."""
+        self._check_chunk(state, x_cells, x_actions)
+        N, n, _ = x_cells.shape
+        log_weight = state["log_weight"]
+        table = self.log_likelihood_table.to(log_weight.device)
+        CA = table.shape[0]
+        flat = x_cells.to(log_weight.device).long() * NUM_ACTIONS + x_actions.to(log_weight.device).long()
+        flat = flat + CA * torch.arange(N * n, device=log_weight.device).view(N, n, 1)
+        counts = torch.bincount(flat.reshape(-1), minlength=N * n * CA).view(N, n, CA).to(torch.float64)
+        thetas = torch.empty(N, n, 2, dtype=torch.float64, device=log_weight.device)
+        posteriors = (torch.empty(N, n, self.posterior_size, dtype=torch.float64, device=log_weight.device)
+                      if with_posterior else None)
+        block = max(1, ROW_BLOCK_ELEMENTS // max(1, n * self.joint_size))
+        for lo in range(0, N, block):
+            rows = slice(lo, min(N, lo + block))
+            running = counts[rows] @ table  # (b, n, K L): each episode's log-likelihood
+            current = log_weight[rows]
+            for j in range(n):
+                current = self._forget(current + running[:, j])
+                marginal = self._marginal(current)
+                thetas[rows, j] = self._estimate_from(current, marginal)
+                if posteriors is not None:
+                    posteriors[rows, j] = marginal
+            log_weight[rows] = current
+        state["counts"].zero_()
+        return state, thetas, posteriors
+
+    # --- outputs -------------------------------------------------------------
+    def _marginal(self, log_weight: torch.Tensor) -> torch.Tensor:
+        """``p(theta^k | data)``: the joint posterior summed over tau, (..., K)."""
+        joint = torch.softmax(log_weight, dim=-1)
+        return joint.view(*joint.shape[:-1], self.posterior_size, self.num_taus).sum(-1)
+
+    def _estimate_from(self, log_weight: torch.Tensor, marginal: torch.Tensor) -> torch.Tensor:
+        grid = self.grid.to(log_weight.device)
+        if self.emit == "mean":
+            return marginal @ grid
+        return grid[first_argmin(-marginal.log(), MAP_TIE_TOL)]
+
+    def joint_posterior(self, state: TensorDict) -> torch.Tensor:
+        """``p(theta^k, tau_l | data)``, (N, K, L)."""
+        return torch.softmax(state["log_weight"], dim=-1).view(-1, self.posterior_size, self.num_taus)
+
+    def tau_posterior(self, state: TensorDict) -> torch.Tensor:
+        """``p(tau_l | data)``: the joint posterior summed over theta, (N, L)."""
+        return self.joint_posterior(state).sum(1)
+
+    def posterior(self, state: TensorDict) -> torch.Tensor:
+        """The marginal posterior over the theta grid, (N, K): what posterior-reading policies act on."""
+        return self._marginal(state["log_weight"])
+
+    def estimate(self, state: TensorDict) -> torch.Tensor:
+        return self._estimate_from(state["log_weight"], self.posterior(state))
+
+    def estimate_and_posterior(self, state: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
+        posterior = self.posterior(state)
+        return self._estimate_from(state["log_weight"], posterior), posterior
