@@ -12,10 +12,9 @@ import argparse
 import json
 from pathlib import Path
 
-import matplotlib.pyplot as plt
 
 from rp_torchrl.evaluation import ProtocolResults
-from rp_torchrl.evaluation.figures import heatmap_figure
+from rp_torchrl.evaluation.figures import heatmap_figure, save_figure
 
 ROWS = [  # (run folder name, row label)
     ("adaptpool_risk", "adaptpool_risk (Bayes posterior)"),
@@ -60,10 +59,7 @@ def main() -> None:
         k = int(per_type.argmax())
         print(f"{name}: worst type at episode 1000 {res.types[k].tolist()}, regret {float(per_type[k]):.2f}")
     fig = heatmap_figure(runs, "regret", episode=1000)
-    fig.suptitle("regret per test type at episode 1000 (mean of 10 runs)", fontsize=10)
-    args.figure.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.figure, dpi=120)
-    plt.close(fig)
+    save_figure(fig, args.figure.with_suffix(""))  # PNG (200 dpi) and PDF, written atomically
     print(f"figure: {args.figure}")
 
 

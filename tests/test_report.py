@@ -60,6 +60,8 @@ def _recomputed(npz: dict, quantity: str) -> np.ndarray:
 def test_report_files_and_labels(written):
     for name in FIGURES:
         assert (written / f"{name}.png").stat().st_size > 0, name
+        assert (written / f"{name}.pdf").read_bytes()[:5] == b"%PDF-", name
+    assert not [p.name for p in written.iterdir() if p.name.startswith(".")]  # no temporary file left
     data = json.loads((written / "report.json").read_text())
     assert {run["label"] for run in data["runs"]} == LABELS
     # 10, 100 and 1000 lie beyond these 3 episodes; the last one is always reported
@@ -121,6 +123,17 @@ def test_duplicate_labels_are_told_apart(sweep, tmp_path):
     assert [run.folder for run in report.load_sweep(folder)] == [folder]
 
 
+def test_python_dash_m_runs_the_report(sweep, tmp_path):
+    """``python -m rp_torchrl.report`` (the package's __main__), with the figures' options."""
+    command = [sys.executable, "-m", "rp_torchrl.report", str(sweep), "--out", str(tmp_path / "out"), "--resamples",
+               "99", "--band-resamples", "99", "--colour-scale", "per_panel"]
+    done = subprocess.run(command, cwd=REPO, env={**os.environ, **ONE_THREAD}, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.strip() == str(tmp_path / "out" / "report.md")
+    assert "(99 resamples, seed 0) at up to" in (tmp_path / "out" / "report.md").read_text()
+
+
 def test_no_runs_is_a_clear_error(tmp_path, capsys):
     (tmp_path / "stray").mkdir()
     (tmp_path / "stray" / "results.npz").write_bytes(b"")
@@ -158,6 +171,10 @@ def test_failed_and_unreadable_jobs_are_named_and_the_rest_reported(sweep, tmp_p
     killed = copy / "9_oracle" / ".hydra"
     killed.mkdir(parents=True)
     (killed / "config.yaml").write_text("algo:\n  name: oracle\n")
+    failed = copy / "10_rand" / ".hydra"
+    failed.mkdir(parents=True)
+    (failed / "config.yaml").write_text("algo:\n  name: rand\n")
+    (failed.parent / "failed.json").write_text('{"error": "config error: eval.runs must be an integer >= 1; got 0"}')
     truncated = tmp_path / "truncated"
     shutil.copytree(sweep, truncated)
     victim = report.find_run_folders(truncated)[1]
@@ -166,7 +183,9 @@ def test_failed_and_unreadable_jobs_are_named_and_the_rest_reported(sweep, tmp_p
     with caplog.at_level("WARNING", logger="rp_torchrl.report"):
         text = report.write_report(copy, tmp_path / "out", n_resamples=99).read_text()
         truncated_text = report.write_report(truncated, tmp_path / "out2", n_resamples=99).read_text()
-    assert f"{first.name}: no results.npz" in text and "9_oracle: no results.npz" in text
+    assert f"{first.name}: no results.npz and no recorded failure (killed, or still running)" in text
+    assert "9_oracle: no results.npz and no recorded failure" in text
+    assert "10_rand: failed: config error: eval.runs must be an integer >= 1; got 0" in text
     assert f"| {report.load_sweep(copy)[0].label} |" in text  # the job that finished is still there
     assert f"{victim.name}: unreadable results.npz" in truncated_text
     assert any(victim.name in message and "skipping" in message for message in caplog.messages)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -13,6 +14,34 @@ import torch
 from ..files import atomic_write_bytes
 
 DEFAULT_REPORT_EPISODES = (1, 10, 100, 1000)
+# What the protocol scores per (test type, run, episode): the paper's Figure 3 (a), (b) and (c).
+CURVE_QUANTITIES = ("total_reward", "regret", "inference_error")
+# The worst test type of each quantity: the least total reward, the most regret and inference error.
+WORST_OVER_TYPES = {"total_reward": "min", "regret": "max", "inference_error": "max"}
+
+
+def _over_types(values: torch.Tensor | np.ndarray, how: str, dim: int) -> torch.Tensor | np.ndarray:
+    """``how`` (min, mean, max) of a tensor or an array along ``dim``, keeping its kind."""
+    if isinstance(values, torch.Tensor):
+        return getattr(values, {"min": "amin", "max": "amax"}.get(how, how))(dim)
+    return getattr(np, how)(values, axis=dim)
+
+
+def curve_statistics(run_means: Mapping[str, torch.Tensor | np.ndarray],
+                     type_dim: int = 0) -> dict[str, torch.Tensor | np.ndarray]:
+    """The curve statistics of docs/game.md from run-means per test type (tensors or arrays): for each
+    quantity of ``run_means`` (CURVE_QUANTITIES, in that order) ``<quantity>_avg``, the mean over the
+    types (along ``type_dim``), and ``<quantity>_worst``, the worst type (WORST_OVER_TYPES).
+
+    The one definition of these numbers: ProtocolResults.curves, the test phase's per-episode log
+    and the report's bootstrap (on each resample's run-means, as arrays: numpy's reductions over a
+    short last axis are the faster ones there) all call it."""
+    statistics = {}
+    for quantity in (q for q in CURVE_QUANTITIES if q in run_means):
+        values = run_means[quantity]
+        statistics[f"{quantity}_avg"] = _over_types(values, "mean", type_dim)
+        statistics[f"{quantity}_worst"] = _over_types(values, WORST_OVER_TYPES[quantity], type_dim)
+    return statistics
 
 
 @dataclass
@@ -65,18 +94,17 @@ class ProtocolResults:
         """``|theta_e - theta_test|_2``, (K, R, E)."""
         return (self.thetas - self.types[:, None, None, :]).norm(dim=-1)
 
+    def per_run(self, quantity: str) -> torch.Tensor:
+        """(K, R, E) of one of CURVE_QUANTITIES: total_reward, regret or inference_error."""
+        if quantity not in CURVE_QUANTITIES:
+            raise ValueError(f"quantity must be one of {CURVE_QUANTITIES}; got {quantity!r}")
+        return getattr(self, {"total_reward": "totals"}.get(quantity, quantity))  # regret, inference_error: properties
+
     def curves(self) -> dict[str, np.ndarray]:
         """Per-episode figures (E,): over runs the mean, then over types the average and the worst case
-        (NaN at unscored episodes for the total reward and the regret)."""
-        total, regret, err = (x.mean(1) for x in (self.totals, self.regret, self.inference_error))
-        return {
-            "total_reward_avg": total.mean(0).numpy(),
-            "total_reward_worst": total.amin(0).numpy(),
-            "regret_avg": regret.mean(0).numpy(),
-            "regret_worst": regret.amax(0).numpy(),
-            "inference_error_avg": err.mean(0).numpy(),
-            "inference_error_worst": err.amax(0).numpy(),
-        }
+        (:func:`curve_statistics`; NaN at unscored episodes for the total reward and the regret)."""
+        run_means = {q: self.per_run(q).mean(1) for q in CURVE_QUANTITIES}
+        return {key: value.numpy() for key, value in curve_statistics(run_means).items()}
 
     def summary(self, episodes=DEFAULT_REPORT_EPISODES) -> dict:
         """The curves at the given episodes that the run scored (else at its last scored one), plus
@@ -111,7 +139,7 @@ class ProtocolResults:
         atomic_write_bytes(folder / "summary.json", json.dumps(self.summary(), indent=2).encode())
 
     @classmethod
-    def load(cls, folder: str | Path) -> "ProtocolResults":
+    def load(cls, folder: str | Path) -> ProtocolResults:
         data = np.load(Path(folder) / "results.npz")
         return cls(types=torch.from_numpy(data["types"]), totals=torch.from_numpy(data["totals"]).double(),
                    thetas=torch.from_numpy(data["thetas"]).double(), optimal=torch.from_numpy(data["optimal"]),
