@@ -81,7 +81,7 @@ def main(argv=None) -> None:
                                    ("lr_final", args.lr_final)) if v is not None}
 
     from rp_torchrl.policies import PoolPolicy
-    from rp_torchrl.policies.dqn_training import AdaptDQNTrainer
+    from rp_torchrl.training import AdaptDQNTrainer
 
     torch.set_num_threads(args.threads)
     cache_dir = default_cache_dir()

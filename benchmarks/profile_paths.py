@@ -110,7 +110,7 @@ def env():
 
 def dqn():
     """AdaptDQN training, paper mode, 8 batches of the default config."""
-    from rp_torchrl.policies.dqn_training import AdaptDQNTrainer
+    from rp_torchrl.training import AdaptDQNTrainer
 
     return lambda: AdaptDQNTrainer(total_frames=8 * 1024 * 25, use_cache=False).train()  # a fresh trainer each call
 

@@ -10,14 +10,23 @@ import logging
 import time
 from pathlib import Path
 
+from typing import NamedTuple
+
+from hydra.utils import get_method, instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from .evaluation.protocol import EvalConfig, check_compatible
+from .game.partners import PartnerModel
 from .game.spec import GameSpec, grid_points_per_side
+from .game.tables import CRITERIA
 from .policies.baselines import BestResponsePolicy, fixed_policy
 from .policies.base import TypeConditionedPolicy
 from .policies.dqn import AdaptDQNPolicy
-from .policies.dqn_training import AdaptDQNTrainer
 from .policies.pool import PoolPolicy
-from .policies.risk import RiskPoolPolicy
-from .run import RunContext
+from .policies.risk import POLICY_UPDATES, RULES, RiskPoolPolicy, check_level
+from .inference.base import TypeInference
+from .run import CHECKPOINT_FILE, RunContext, check_config, check_partner
+from .training import AdaptDQNTrainer
 
 log = logging.getLogger("rp_torchrl")
 
@@ -45,6 +54,85 @@ def fixed(criterion: str, candidate_step: float = 0.1, type_step: float = 0.1, *
              choice.theta.tolist(), choice.worst_regret, choice.mean_regret)
     ctx.log({"train/fixed_worst_regret": choice.worst_regret, "train/fixed_mean_regret": choice.mean_regret}, 0)
     return policy
+
+
+def _check_adaptpool(eps: float, **_) -> None:
+    grid_points_per_side(eps, "algo.eps")
+
+
+def _check_fixed(criterion: str, candidate_step: float = 0.1, type_step: float = 0.1, **_) -> None:
+    if criterion not in CRITERIA:
+        raise ValueError(f"algo.train.criterion must be one of {CRITERIA}; got {criterion!r}")
+    grid_points_per_side(candidate_step, "algo.train.candidate_step")
+    grid_points_per_side(type_step, "algo.train.type_step")
+
+
+def _check_adaptpool_posterior(rule: str = "risk", eps: float = 0.25, level: float = 0.99, update: str = "episode",
+                               grid_step: float | None = None, grid_points=None, **_) -> None:
+    if rule not in RULES:
+        raise ValueError(f"algo.rule must be one of {RULES}; got {rule!r}")
+    if update not in POLICY_UPDATES:
+        raise ValueError(f"algo.update must be one of {POLICY_UPDATES}; got {update!r}")
+    grid_points_per_side(eps, "algo.eps")
+    check_level(level)
+    if grid_step is None and grid_points is None:
+        raise ValueError(f"adaptpool_{rule} acts on a posterior over a grid: it needs inference=bayes or bayes_tau "
+                         "(the config reads the grid from inference.grid_step / inference.grid_points)")
+
+
+def _check_adaptdqn(target: str = "qstar", checkpoint: str | None = None, resume: bool = False,
+                    checkpoint_every: int | None = None, *, spec: GameSpec, **trainer_args) -> None:
+    if resume and checkpoint is None:
+        raise ValueError("algo.train.resume=true needs a checkpoint to resume from: give "
+                         "algo.train.checkpoint=<run folder>/checkpoint.pt (to continue a killed run in its own "
+                         "folder, use resume=true hydra.run.dir=<its folder>)")
+    if checkpoint is not None and not Path(checkpoint).is_file():
+        raise ValueError(f"algo.train.checkpoint must be an existing checkpoint file; got {checkpoint!r}")
+    # the trainer checks every other field as it is built (a network and an optimiser: no work yet)
+    AdaptDQNTrainer(target=target, checkpoint_every=checkpoint_every, spec=spec, use_cache=False, **trainer_args)
+
+
+# The training functions' own fields, checked from the config before any work (train.py, check_algo).
+_CHECKS = {"adaptpool": _check_adaptpool, "fixed": _check_fixed, "adaptpool_posterior": _check_adaptpool_posterior,
+           "adaptdqn": _check_adaptdqn}
+
+
+def check_algo(train: DictConfig, spec: GameSpec) -> None:
+    """Check ``algo.train``'s fields (ranges, names, files) without training: a bad one raises a ValueError
+    that names its command-line key."""
+    function = get_method(train._target_)
+    check = _CHECKS.get(function.__name__)
+    if check is None:
+        return
+    args = {k: v for k, v in OmegaConf.to_container(train, resolve=True).items() if k != "_target_"}
+    if function.__name__ == "adaptdqn":
+        args["spec"] = spec
+    check(**args)
+
+
+class RunParts(NamedTuple):
+    """What a run is made of besides the policy it trains: the game, the inference module, the protocol
+    and the partner model."""
+
+    spec: GameSpec
+    inference: TypeInference
+    protocol: EvalConfig
+    partner: PartnerModel
+
+
+def build_run(cfg: DictConfig) -> RunParts:
+    """Build every part of a run from its config and check every field, the algo's included, before any
+    work: a bad field raises a ValueError (or TypeError) whose message names its command-line key."""
+    check_config(cfg)
+    spec = instantiate(cfg.env)
+    # (_partial_: Hydra would turn the spec into a config if passed through instantiate itself)
+    inference = instantiate(cfg.inference, _partial_=True)(spec=spec)
+    protocol = instantiate(cfg.eval)
+    check_compatible(protocol.mode, inference)
+    partner = instantiate(cfg.partner)  # what x really is (docs/partners.md)
+    check_partner(partner, spec, protocol)
+    check_algo(cfg.algo.train, spec)
+    return RunParts(spec, inference, protocol, partner)
 
 
 def check_policy(policy) -> TypeConditionedPolicy:
@@ -79,20 +167,17 @@ def adaptpool_posterior(rule: str = "risk", eps: float = 0.25, level: float = 0.
     return policy
 
 
-def adaptdqn(target: str = "qstar", checkpoint: str | None = None, resume: bool = False, *, spec: GameSpec,
-             ctx: RunContext, **trainer_args):
+def adaptdqn(target: str = "qstar", checkpoint: str | None = None, resume: bool = False,
+             checkpoint_every: int | None = None, *, spec: GameSpec, ctx: RunContext, **trainer_args):
     """AdaptDQN (Algorithm 3): one Q-network on the state augmented with theta, trained on
     Theta_0.25 (``target="qstar"``: the paper's regression on Q*; ``"td"``: standard DQN).
 
-    ``checkpoint``: a checkpoint of an earlier run: with ``resume`` training continues from it
-    (network, optimiser, step), otherwise its network is evaluated as it is. The trained
-    network, optimiser and step are saved as ``checkpoint.pt`` in the run folder.
+    The trainer keeps ``checkpoint.pt`` in the run folder: every ``checkpoint_every`` batches, at
+    SIGTERM / SIGINT (``ctx.stop``) and at the end. A run started with ``resume=true`` in the folder of a
+    killed run (``ctx.resume``) continues from that checkpoint. ``checkpoint``: a checkpoint of another
+    run: with ``resume`` training continues from it, otherwise its network is evaluated as it is.
     """
-    if resume and checkpoint is None:
-        raise ValueError("algo.train.resume=true needs a checkpoint to resume from: give "
-                         "algo.train.checkpoint=<run folder>/checkpoint.pt (nothing to resume otherwise)")
-    if checkpoint is not None and not Path(checkpoint).is_file():
-        raise ValueError(f"algo.train.checkpoint must be an existing checkpoint file; got {checkpoint!r}")
+    _check_adaptdqn(target, checkpoint, resume, checkpoint_every, spec=spec, **trainer_args)
     if checkpoint is not None and not resume:
         log.info("AdaptDQN: evaluating the network of %s (no training)", checkpoint)
         return AdaptDQNPolicy.from_checkpoint(checkpoint, spec, device=ctx.device)
@@ -104,14 +189,17 @@ def adaptdqn(target: str = "qstar", checkpoint: str | None = None, resume: bool 
         bar.update(pct - done[0])
         done[0] = pct
 
+    own = ctx.output_dir / CHECKPOINT_FILE
     trainer = AdaptDQNTrainer(target=target, spec=spec, device=ctx.device, seed=ctx.seed, cache_dir=ctx.cache_dir,
-                              log=ctx.log, progress=progress, **trainer_args)
-    if checkpoint is not None:
-        trainer.load_checkpoint(checkpoint)
-        log.info("AdaptDQN: resuming from %s at step %d", checkpoint, trainer.step)
+                              checkpoint_path=own, checkpoint_every=checkpoint_every, stop=ctx.stop, log=ctx.log,
+                              progress=progress, **trainer_args)
+    start = own if ctx.resume and own.is_file() else checkpoint
+    if start is not None:
+        trainer.load_checkpoint(start)
+        progress(trainer.step * trainer.frames_per_batch, trainer.total_frames)
+        log.info("AdaptDQN: resuming from %s at batch %d of %d", start, trainer.step, trainer.num_batches)
     log.info("AdaptDQN (%s): %d env steps in %d batches of %d", target, trainer.total_frames, trainer.num_batches,
              trainer.frames_per_batch)
     policy = trainer.train()
-    path = trainer.save_checkpoint(ctx.output_dir / "checkpoint.pt")
-    log.info("AdaptDQN: checkpoint %s", path)
+    log.info("AdaptDQN: checkpoint %s", own)
     return policy

@@ -2,23 +2,33 @@
 
 from __future__ import annotations
 
+import functools
+import importlib.util
 import json
 import logging
 import os
 import sys
-from contextlib import contextmanager
+import tempfile
+import traceback
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import torch
+import yaml
 from hydra.errors import InstantiationException
+from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
+from tqdm.contrib.logging import logging_redirect_tqdm
 
 from .evaluation.figures import save_run_figures
 from .evaluation.results import ProtocolResults
 from .files import atomic_write_bytes
+from .game.partners import PartnerModel
 from .game.spec import grid_points_per_side
+from .game.tables import show_progress_bars
+from .stop import Interrupted, StopRequest
 
 log = logging.getLogger("rp_torchrl")
 
@@ -41,7 +51,14 @@ class RunContext:
     cache_dir: Path | None = None
     logger: Any = None  # a torchrl.record.loggers.Logger, or None
     progress: bool = True
+    resume: bool = False  # continue the killed run whose checkpoints lie in output_dir
+    stop: StopRequest = field(default_factory=StopRequest)  # set by SIGTERM / SIGINT within resumable()
     _bars: list = field(default_factory=list)
+
+    @property
+    def test_phase_file(self) -> Path:
+        """Where the test phase keeps its state between blocks of episodes."""
+        return self.output_dir / TEST_PHASE_FILE
 
     def log(self, metrics: dict[str, float], step: int) -> None:
         """Scalars to TensorBoard (or whichever TorchRL logger is configured)."""
@@ -59,11 +76,17 @@ class RunContext:
         self._bars.append(bar)
         return bar
 
-    def close(self) -> None:
+    def close_bars(self) -> None:
+        """Close the bars still shown (before the run's last log lines)."""
         for bar in self._bars:
             bar.close()
+        self._bars.clear()
+
+    def close(self) -> None:
+        self.close_bars()
         experiment = getattr(self.logger, "experiment", None)
-        for method in ("flush", "close"):  # TensorBoard's writer has both; TorchRL's CSV experiment neither
+        # TensorBoard's writer has flush and close, a W&B run finish; TorchRL's CSV experiment none
+        for method in ("flush", "close", "finish"):
             if hasattr(experiment, method):
                 getattr(experiment, method)()
 
@@ -85,7 +108,10 @@ def flat_hparams(cfg: DictConfig) -> dict[str, Any]:
 
 
 RUN_CONFIG = "run_config.yaml"  # the resolved config of a finished run, written last
-RESULT_NEUTRAL = ("progress", "threads", "rerun")  # config keys that change no result
+STARTED_CONFIG = "run_started.yaml"  # the resolved config of a run, written when it starts
+CHECKPOINT_FILE = "checkpoint.pt"  # AdaptDQN's trainer
+TEST_PHASE_FILE = "test_phase.pt"  # the test phase's totals so far
+RESULT_NEUTRAL = ("progress", "threads", "rerun", "resume")  # config keys that change no result
 
 
 def resolved_config(cfg: DictConfig) -> str:
@@ -121,6 +147,70 @@ def finished_run(cfg: DictConfig) -> dict | None:
         return None
     log.info("%s finished earlier with this config: kept as it is (rerun=true runs it again)", folder)
     return summary
+
+
+def _result_config(cfg: DictConfig | dict) -> dict:
+    """The resolved config without the keys that change no result (flattened to dotted keys)."""
+    tree = cfg if isinstance(cfg, dict) else OmegaConf.to_container(cfg, resolve=True)
+    return {k: v for k, v in flat_hparams(OmegaConf.create(tree)).items() if k.split(".")[0] not in RESULT_NEUTRAL}
+
+
+def check_resume(cfg: DictConfig) -> bool:
+    """Whether this run continues a killed run in its folder (``resume=true``), checked before any work.
+
+    A run records its resolved config when it starts (``run_started.yaml``). ``resume=true`` needs that
+    record and the same config (the keys that differ are named); a single run with nothing to resume is
+    refused, a sweep's job with nothing to resume starts (the jobs a killed sweep never began).
+    Without ``resume``, a folder that holds a killed run is started afresh, with a warning."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    folder = Path(HydraConfig.get().runtime.output_dir)
+    started = folder / STARTED_CONFIG
+    killed = started.is_file() and not (folder / RUN_CONFIG).is_file()
+    if not cfg.get("resume", False):
+        if killed and ((folder / CHECKPOINT_FILE).is_file() or (folder / TEST_PHASE_FILE).is_file()):
+            log.warning("%s holds a run that did not finish: starting afresh (resume=true would continue it)", folder)
+        return False
+    if not started.is_file():
+        if HydraConfig.get().mode == RunMode.MULTIRUN:
+            log.warning("resume=true: nothing to resume in %s (no run started there): starting it", folder)
+            return False
+        raise ValueError(f"resume=true: nothing to resume in {folder} (no run was started there); give the killed "
+                         "run's folder with hydra.run.dir=<folder> (a sweep's: -m ... hydra.sweep.dir=<folder>), "
+                         "or run without resume=true")
+    try:
+        before = _result_config(OmegaConf.to_container(OmegaConf.load(started)))
+    except (OSError, yaml.YAMLError) as error:
+        raise ValueError(f"resume=true: {started} cannot be read ({error}); run without resume=true") from None
+    now = _result_config(cfg)
+    differ = sorted(k for k in before.keys() | now.keys() if before.get(k) != now.get(k))
+    if differ:
+        shown = "; ".join(f"{k}: {before.get(k)!r} then, {now.get(k)!r} now" for k in differ[:8])
+        raise ValueError(f"resume=true: the run in {folder} was started with another config ({shown}); resume with "
+                         "the same overrides, or run without resume=true")
+    return True
+
+
+@contextmanager
+def resumable(ctx: RunContext):
+    """The run's work: SIGTERM and SIGINT stop it at its next checkpoint (see :mod:`rp_torchrl.stop`), and
+    the run then ends with one line that says how to continue it, exit status 128 + the signal's number;
+    log lines are written above the progress bars, not into them."""
+    # log lines go through tqdm.write while bars are shown, so they do not glue onto a bar
+    redirect = logging_redirect_tqdm(loggers=[logging.getLogger()]) if ctx.progress else nullcontext()
+    if ctx.progress:  # a bar for every table build (best responses, J / G tables, regret picks)
+        show_progress_bars(lambda desc, total: ctx.progress_bar(total, desc))
+    with ctx.stop.installed(), redirect:
+        try:
+            yield
+        except Interrupted as stop:
+            ctx.close()
+            print(f"{stop}. Continue it with the same command and resume=true "
+                  f"(its folder: {ctx.output_dir})", file=sys.stderr, flush=True)
+            raise SystemExit(stop.exit_status) from None
+        finally:
+            show_progress_bars(None)
 
 
 def provenance(cfg: DictConfig, ctx: RunContext) -> dict[str, Any]:
@@ -160,8 +250,9 @@ def provenance(cfg: DictConfig, ctx: RunContext) -> dict[str, Any]:
 
 def save_outputs(ctx: RunContext, name: str, results: ProtocolResults, extra: dict | None = None,
                  cfg: DictConfig | None = None) -> dict:
-    """results.npz, summary.json, PNG figures (also sent to TensorBoard as images), then the resolved
+    """results.npz, summary.json, PNG and PDF figures (the PNGs also sent to TensorBoard as images), then the resolved
     config (``run_config.yaml``, last: its presence marks a finished run)."""
+    ctx.close_bars()
     if extra:
         results.meta.update(extra)
     results.save(ctx.output_dir)
@@ -175,10 +266,24 @@ def save_outputs(ctx: RunContext, name: str, results: ProtocolResults, extra: di
             ctx.logger.experiment.add_image(f"figures/{key}", image, dataformats="HWC")
     summary = json.loads((ctx.output_dir / "summary.json").read_text())
     if cfg is not None:
+        log_hparams_with_metrics(ctx, flat_hparams(cfg), results)
         atomic_write_bytes(ctx.output_dir / "run.json", json.dumps(provenance(cfg, ctx), indent=2).encode())
         atomic_write_bytes(ctx.output_dir / RUN_CONFIG, resolved_config(cfg).encode())
     log.info("summary: %s", json.dumps(summary["at_episode"], indent=None))
     return summary
+
+
+def log_hparams_with_metrics(ctx: RunContext, hparams: dict[str, Any], results: ProtocolResults) -> None:
+    """The run's config as TensorBoard hparams, with the regret, reward and inference error at the last
+    scored episode as its metrics (``final/...``), in the run's own folder: TensorBoard's HParams tab then
+    sorts the runs of a sweep by them. TensorBoard only (other loggers have no hparams with metrics)."""
+    add_hparams = getattr(getattr(ctx.logger, "experiment", None), "add_hparams", None)
+    if add_hparams is None:
+        return
+    last = results.scored_episodes[-1]
+    metrics = {f"final/{name}": float(curve[last - 1]) for name, curve in results.curves().items()}
+    # run_name=".": the writer's own folder, not a sub-run of its own with no scalars
+    add_hparams(hparams, metrics, run_name=".")
 
 
 DEVICES = ("cpu", "cuda")
@@ -197,6 +302,10 @@ def check_device(device: str) -> torch.device:
 class ConfigError(SystemExit):
     """A bad config, reported as one paragraph on stderr (no traceback), exit status 2, before any work."""
 
+    def __init__(self, message: str):
+        super().__init__(2)
+        self.message = message
+
 
 @contextmanager
 def refuse_bad_config():
@@ -208,12 +317,75 @@ def refuse_bad_config():
         cause = error
         while isinstance(cause, InstantiationException) and cause.__cause__ is not None:
             cause = cause.__cause__
-        message = str(cause).strip().splitlines()
-        print(f"config error: {' '.join(line.strip() for line in message)}", file=sys.stderr, flush=True)
-        raise ConfigError(2) from None
+        message = "config error: " + " ".join(line.strip() for line in str(cause).strip().splitlines())
+        print(message, file=sys.stderr, flush=True)
+        raise ConfigError(message) from None
 
 
-LOGGER_BACKENDS = ("tensorboard", "csv", "")
+FAILED_FILE = "failed.json"  # a sweep job's error, written where the job failed
+
+
+def sweep_job(task: Callable[[DictConfig], Any]) -> Callable[[DictConfig], Any]:
+    """A sweep's job that fails (a bad config, an exception) records why in ``failed.json`` in its folder
+    and returns, so that the launcher runs the sweep's other jobs (joblib would otherwise cancel them);
+    :class:`FailedJobs` then ends the sweep with exit status 1 and lists the failed jobs. A single run
+    fails as before; a signal (SIGTERM, Ctrl-C) stops a sweep's job and the sweep."""
+
+    @functools.wraps(task)
+    def job(cfg: DictConfig) -> Any:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        if HydraConfig.get().mode != RunMode.MULTIRUN:
+            return task(cfg)
+        folder = Path(HydraConfig.get().runtime.output_dir)
+        (folder / FAILED_FILE).unlink(missing_ok=True)
+        try:
+            return task(cfg)
+        except ConfigError as error:
+            reason, detail = error.message, None
+        except Exception as error:  # noqa: BLE001 - any failure of one job must not take the others down
+            reason, detail = f"{type(error).__name__}: {error}", traceback.format_exc()
+            log.error("the job in %s failed: %s", folder, reason, exc_info=True)
+        folder.mkdir(parents=True, exist_ok=True)
+        record = {"error": reason, "traceback": detail, "overrides": list(HydraConfig.get().overrides.task)}
+        atomic_write_bytes(folder / FAILED_FILE, json.dumps(record, indent=2).encode())
+        return None
+
+    return job
+
+
+class FailedJobs(Callback):
+    """Hydra callback (``hydra.callbacks`` in conf/config.yaml): at the end of a sweep, list the jobs that
+    recorded a failure (:func:`sweep_job`) and exit with status 1 if there are any."""
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        failed = sorted(Path(config.hydra.sweep.dir).rglob(FAILED_FILE))
+        if not failed:
+            return
+        lines = [f"  {p.parent}: {json.loads(p.read_text())['error']}" for p in failed]
+        print(f"{len(failed)} job(s) of the sweep failed (the others ran; run the sweep again to redo "
+              "only these):\n" + "\n".join(lines), file=sys.stderr, flush=True)
+        raise SystemExit(1)
+
+
+LOGGER_BACKENDS = ("tensorboard", "csv", "wandb", "")
+
+
+def check_writable_folder(folder: Path, key: str) -> None:
+    """``folder`` is a folder this process can write to, or can be made in one: checked by making and
+    removing a temporary file in it (or in its first existing parent), before any work."""
+    parent = folder
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"{key} must be a folder; got {str(folder)!r}, and {str(parent)!r} is a file")
+    try:
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as error:
+        raise ValueError(f"{key} must be a folder this user can write to; {str(parent)!r} is not writable "
+                         f"({error.strerror}). Set {key}=<a folder of yours> (or RP_TORCHRL_CACHE)") from None
 
 
 def check_config(cfg: DictConfig) -> torch.device:
@@ -224,30 +396,66 @@ def check_config(cfg: DictConfig) -> torch.device:
     threads = cfg.get("threads", None)
     if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or threads < 1):
         raise ValueError(f"threads must be null or an integer >= 1; got {threads!r}")
+    for key in ("progress", "rerun", "resume"):
+        if not isinstance(cfg.get(key, False), bool):
+            raise ValueError(f"{key} must be true or false; got {cfg.get(key)!r}")
+    if cfg.cache_dir:
+        check_writable_folder(Path(cfg.cache_dir).expanduser(), "cache_dir")
+    if cfg.logger.backend == "wandb" and not isinstance(cfg.logger.get("offline", True), bool):
+        raise ValueError(f"logger.offline must be true or false; got {cfg.logger.offline!r}")
     if cfg.logger.backend not in LOGGER_BACKENDS:
         raise ValueError(f"logger.backend must be one of {LOGGER_BACKENDS}; got {cfg.logger.backend!r}")
+    if cfg.logger.backend == "wandb" and importlib.util.find_spec("wandb") is None:
+        raise ValueError("logger=wandb needs the wandb package: pip install -e '.[wandb]' (offline runs need "
+                         "no account), or choose logger=tensorboard | csv | none")
     if "eps" in cfg.algo:
         grid_points_per_side(cfg.algo.eps, "algo.eps")
     return device
 
 
+def check_partner(partner, spec, protocol) -> None:
+    """The partner model (``partner=``, docs/partners.md) against the game and the protocol, before any work:
+    e.g. a replay file's sizes against ``eval.*``, a partner the protocol cannot score."""
+    if not isinstance(partner, PartnerModel):
+        raise TypeError(f"partner must build a PartnerModel (conf/partner/); got {type(partner).__name__}")
+    partner.check(spec, mode=protocol.mode, grid_size=grid_points_per_side(protocol.type_step, "eval.type_step") ** 2,
+                  runs=protocol.runs, episodes=protocol.episodes)
+
+
+def make_logger(cfg: DictConfig, output_dir: Path):
+    """TorchRL's logger of ``logger.backend`` in the run folder (None for logger=none). W&B runs offline
+    unless ``logger.offline=false``: its files land in ``<run folder>/wandb``, and ``wandb sync`` uploads
+    them later."""
+    from torchrl.record.loggers import get_logger
+
+    backend, name = cfg.logger.backend, str(cfg.algo.name)
+    if not backend:
+        return None
+    if backend == "wandb":
+        wandb_kwargs = {"offline": bool(cfg.logger.get("offline", True)),
+                        "project": cfg.logger.get("project", "rp_torchrl"),
+                        "config": OmegaConf.to_container(cfg, resolve=True)}
+        return get_logger("wandb", logger_name=str(output_dir), experiment_name=name, wandb_kwargs=wandb_kwargs)
+    return get_logger(backend, logger_name=str(output_dir / "tensorboard"), experiment_name=name)
+
+
 def make_context(cfg: DictConfig) -> RunContext:
     """Check the run-level config, seed everything, open the logger in Hydra's run folder."""
     from hydra.core.hydra_config import HydraConfig
-    from torchrl.record.loggers import get_logger
 
     device = check_config(cfg)
+    resume = check_resume(cfg)
     if cfg.get("threads", None):
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     # Absolute paths: with several jobs in one process a relative log dir can lose events.
     output_dir = Path(HydraConfig.get().runtime.output_dir).resolve()
-    backend = cfg.logger.backend
-    logger = get_logger(backend, logger_name=str(output_dir / "tensorboard"), experiment_name=str(cfg.algo.name)) if backend else None
-    if logger is not None and backend == "tensorboard":
-        logger.log_hparams(flat_hparams(cfg))
+    logger = make_logger(cfg, output_dir)
     cache_dir = Path(cfg.cache_dir).expanduser() if cfg.cache_dir else None
-    log.info("run folder %s, device %s, seed %d; the resolved config:\n%s", output_dir, device, cfg.seed,
-             resolved_config(cfg).rstrip())
+    log.info("run folder %s, device %s, seed %d%s; the resolved config:\n%s", output_dir, device, cfg.seed,
+             ", resuming the run there" if resume else "", resolved_config(cfg).rstrip())
+    output_dir.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        atomic_write_bytes(output_dir / STARTED_CONFIG, resolved_config(cfg).encode())
     return RunContext(output_dir=output_dir, device=device, seed=cfg.seed, cache_dir=cache_dir, logger=logger,
-                      progress=bool(cfg.progress))
+                      progress=bool(cfg.progress), resume=resume)

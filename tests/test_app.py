@@ -47,6 +47,25 @@ def train(tmp_path, *overrides, sweep=False, check=True):
 
 
 # ------------------------------------------------------------------ composition
+def test_help_shows_every_option_with_a_line_and_the_allowed_values():
+    from rp_torchrl.evaluation.protocol import MODES, SCORE_EPISODES
+    from rp_torchrl.run import DEVICES
+    from rp_torchrl.training import TRAINING_TARGETS
+
+    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "--help"], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    for group in (p for p in CONF.iterdir() if p.is_dir()):
+        for option in options(group.name):
+            line = next((ln for ln in lines if ln.strip().startswith(f"{group.name}={option} ")), None)
+            assert line is not None and len(line.split(None, 1)[1]) > 10, f"{group.name}={option}"
+    for values in (MODES, SCORE_EPISODES, TRAINING_TARGETS, DEVICES):
+        assert " | ".join(values) in proc.stdout
+    assert "resume" in proc.stdout and "$CONFIG" not in proc.stdout and "_target_" in proc.stdout
+
+
+
 @pytest.mark.parametrize("algo", options("algo"))
 def test_every_algo_composes_with_every_inference_and_eval(algo):
     for inference in options("inference"):
@@ -98,6 +117,14 @@ def test_a_run_leaves_everything_a_researcher_needs(tmp_path):
     images = {tag for acc in events for tag in acc.Tags()["images"]}
     assert {"eval/total_reward_worst", "eval/regret_avg", "eval/inference_error_avg"} <= scalars
     assert "figures/total_reward" in images
+    # the hparams live in the run's own folder, with the final regret and reward as metrics (the
+    # HParams tab sorts a sweep's runs by them)
+    folders = {p.parent for p in run.rglob("events.out.tfevents.*")}
+    assert len(folders) == 1
+    acc = EventAccumulator(str(folders.pop())).Reload()
+    assert "_hparams_/experiment" in acc.PluginTagToContent("hparams")
+    last = ProtocolResults.load(run).curves()["regret_worst"][-1]  # the last episode's
+    assert acc.Scalars("final/regret_worst")[0].value == pytest.approx(last, rel=1e-6)
 
 
 @pytest.mark.parametrize("mode", ["exact", "rollout"])
@@ -112,9 +139,9 @@ def test_seeds_make_runs_reproducible(mode):
 @pytest.mark.parametrize("overrides, message", [
     (["eval.runs=0"], "eval.runs must be an integer >= 1"),
     (["eval.episodes=-1"], "eval.episodes must be an integer >= 1"),
-    (["eval.type_step=0.3"], "eval.type_step must divide 2"),
-    (["algo=adaptpool", "algo.eps=0.3"], "algo.eps must divide 2"),
-    (["algo=adaptpool", "algo.eps=3"], "algo.eps must be in (0, 2]"),
+    (["eval.type_step=0.3"], "eval.type_step must be a number in (0, 2] that divides 2"),
+    (["algo=adaptpool", "algo.eps=0.3"], "algo.eps must be a number in (0, 2] that divides 2"),
+    (["algo=adaptpool", "algo.eps=3"], "algo.eps must be a number in (0, 2] that divides 2"),
     (["inference=bayes", "inference.grid_points=[[2.0,0.0]]"], "inference.grid_points"),
     (["inference=mce_irl", "inference.eta=0"], "inference.eta must be"),
     (["env.gamma=1.0"], "env.gamma must be in [0, 1)"),
@@ -125,8 +152,8 @@ def test_seeds_make_runs_reproducible(mode):
     (["eval.score_episodes=some"], "eval.score_episodes must be one of ('all', 'log')"),
     (["eval.episodes=20", "eval.score_episodes=[1,21]"], "a non-empty list of episodes in 1..20"),
     (["eval.mode=rollout", "eval.score_episodes=log"], "eval.score_episodes must be 'all' with eval.mode=rollout"),
-    (["env.size=1"], "env.size must be an integer >= 2"),
-    (["env.horizon=0"], "env.horizon must be an integer >= 1"),
+    (["env.size=1"], "env.size must be an integer in 2..10"),
+    (["env.horizon=0"], "env.horizon must be an integer in 1..100000"),
     (["env.tau=-1"], "env.tau must be a finite number > 0"),
     (["env.move_success=1.5"], "env.move_success must be in [0, 1]"),
     (["env.start_x=99"], "env.start_x must be a cell index in 0..24"),
@@ -204,7 +231,7 @@ def test_scoring_a_subset_of_episodes_changes_nothing_else(tmp_path):
 
     spec = GameSpec()
     torch.manual_seed(0)
-    policy = AdaptDQNPolicy(make_q_network(spec), spec)  # an untrained network: a table that changes with every estimate
+    policy = AdaptDQNPolicy(make_q_network(spec), spec)  # untrained network: a table that changes with every estimate
     args = dict(type_step=1.0, runs=2, episodes=6)
     full = run_protocol(policy, MCEIRLInference(spec, eta=0.01), spec, EvalConfig(**args), seed=5)
     part = run_protocol(policy, MCEIRLInference(spec, eta=0.01), spec, EvalConfig(**args, score_episodes=[1, 2, 4]),
@@ -243,14 +270,31 @@ def test_a_two_job_sweep_runs_through_the_launcher(tmp_path, launcher):
     assert {p.relative_to(sweep).parts[0] for p in sweep.rglob("events.out.tfevents.*")} == set(jobs)
 
 
+@pytest.mark.parametrize("launcher", ["basic", "joblib"])
+def test_a_failed_job_does_not_take_the_sweep_down(tmp_path, launcher):
+    """One job of the sweep fails (its config is bad): it records why in failed.json, the other job
+    still runs to its results, and the sweep ends with exit status 1 and a line naming the failed job."""
+    tiny = [t for t in TINY if not t.startswith("eval.runs")]
+    proc = train(tmp_path, f"launcher={launcher}", "algo=adaptpool_1", "eval.runs=0,1", "logger=none", *tiny,
+                 sweep=True, check=False)
+    sweep = tmp_path / "sweep"
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    assert (sweep / "1_adaptpool_1" / "results.npz").is_file()
+    failed = json.loads((sweep / "0_adaptpool_1" / "failed.json").read_text())
+    assert failed["error"] == "config error: eval.runs must be an integer >= 1; got 0"
+    assert "1 job(s) of the sweep failed" in proc.stderr and "0_adaptpool_1: config error" in proc.stderr
+
+
 # ------------------------------------------------------------------ exact == rollout
 def _agree(policy, seed_exact=0, seed_rollout=1):
     spec = GameSpec()
     # 64 runs a type: the totals of an untrained network are heavy-tailed (rare collisions), and with
     # fewer runs the largest of 27 z-scores leaves the normal range for some seeds of a correct env
     cfg = dict(type_step=1.0, runs=64, episodes=3)
-    exact = run_protocol(policy, MCEIRLInference(spec, eta=0.01), spec, EvalConfig(**cfg, mode="exact"), seed=seed_exact)
-    rollout = run_protocol(policy, MCEIRLInference(spec, eta=0.01), spec, EvalConfig(**cfg, mode="rollout"), seed=seed_rollout)
+    exact = run_protocol(policy, MCEIRLInference(spec, eta=0.01), spec, EvalConfig(**cfg, mode="exact"),
+                         seed=seed_exact)
+    rollout = run_protocol(policy, MCEIRLInference(spec, eta=0.01), spec, EvalConfig(**cfg, mode="rollout"),
+                           seed=seed_rollout)
     # per type and episode: run-means of the two modes, with their standard errors
     a, b = exact.totals.mean(1), rollout.totals.mean(1)
     se = ((exact.totals.var(1) + rollout.totals.var(1)) / cfg["runs"]).sqrt()
@@ -293,14 +337,15 @@ def test_the_inference_pass_is_shared_through_the_cache(tmp_path):
 def test_adaptdqn_trains_saves_a_checkpoint_and_evaluates_it_again(tmp_path):
     """A tiny AdaptDQN run leaves checkpoint.pt and training curves; evaluating that checkpoint
     (no training) reproduces the run's test phase exactly."""
-    tiny = ["algo=adaptdqn", "algo.train.total_frames=51200", "algo.train.num_envs=256", "algo.train.updates_per_batch=4",
-            "logger=tensorboard", *TINY]
+    tiny = ["algo=adaptdqn", "algo.train.total_frames=51200", "algo.train.num_envs=256",
+            "algo.train.updates_per_batch=4", "logger=tensorboard", *TINY]
     train(tmp_path / "a", *tiny)
     run = tmp_path / "a" / "run"
     assert (run / "checkpoint.pt").is_file()
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    scalars = {t for p in run.rglob("events.out.tfevents.*") for t in EventAccumulator(str(p.parent)).Reload().Tags()["scalars"]}
+    scalars = {t for p in run.rglob("events.out.tfevents.*")
+               for t in EventAccumulator(str(p.parent)).Reload().Tags()["scalars"]}
     assert {"train/loss", "train/epsilon", "train/lr", "train/env_steps_per_s"} <= scalars
     train(tmp_path / "b", *tiny, f"algo.train.checkpoint={run / 'checkpoint.pt'}")
     a, b = (np.load(tmp_path / x / "run" / "results.npz") for x in ("a", "b"))
@@ -312,6 +357,13 @@ def test_logger_csv_writes_its_scalars_and_the_run_succeeds(tmp_path):
     proc = train(tmp_path, "algo=adaptpool_1", "logger=csv", *TINY)
     assert proc.returncode == 0
     assert list((tmp_path / "run").rglob("regret_worst.csv")) and (tmp_path / "run" / "results.npz").is_file()
+
+
+def test_logger_wandb_runs_offline_through_torchrl_without_an_account(tmp_path):
+    proc = train(tmp_path, "algo=adaptpool_1", "logger=wandb", *TINY)
+    assert proc.returncode == 0
+    runs = list((tmp_path / "run" / "wandb").glob("offline-run-*/run-*.wandb"))
+    assert len(runs) == 1 and b"eval/regret_worst" in runs[0].read_bytes()  # the evaluation's scalars
 
 
 def test_a_finished_run_is_kept_when_run_again_and_rerun_redoes_it(tmp_path):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import signal
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -11,9 +13,10 @@ from torchrl.envs import TransformedEnv
 from rp_torchrl.envs import GatheringEnv, GridTheta, ThetaTransform, UniformTheta
 from rp_torchrl.game import GameSpec, theta_grid
 from rp_torchrl.inference import OracleInference
-from rp_torchrl.policies import AdaptDQNPolicy, AdaptDQNTrainer, make_q_network
+from rp_torchrl.policies import AdaptDQNPolicy, make_q_network
 from rp_torchrl.policies.dqn import q_values_from_cells
-from rp_torchrl.policies.dqn_training import FusedAdamStep, RegressionStep, grid_index, grid_q_star, make_adam
+from rp_torchrl.stop import Interrupted
+from rp_torchrl.training import AdaptDQNTrainer, FusedAdamStep, RegressionStep, grid_index, grid_q_star, make_adam
 
 SPEC = GameSpec()
 
@@ -295,7 +298,7 @@ def test_checkpoint_round_trips_network_optimiser_and_step(q_cache, tmp_path):
     trainer.train()
     path = trainer.save_checkpoint(tmp_path / "ckpt.pt")
 
-    fresh = small_trainer(q_cache, seed=99, total_frames=64 * 25 * 3)
+    fresh = small_trainer(q_cache, total_frames=64 * 25 * 3)  # the same config: only a resume of it loads
     x = torch.rand(33, 52)
     assert not torch.equal(fresh.q_network(x), trainer.q_network(x))
     fresh.load_checkpoint(path)
@@ -316,38 +319,61 @@ def test_checkpoint_round_trips_network_optimiser_and_step(q_cache, tmp_path):
                                     "activation": "LeakyReLU", "negative_slope": 0.1}
 
 
-def test_training_resumed_from_a_checkpoint_continues_the_schedule(q_cache, tmp_path):
-    class Stop(Exception):
-        pass
+def test_a_resumed_training_ends_with_the_uninterrupted_network(q_cache, tmp_path):
+    """Stopped by a signal after its first segment (5 batches of 100 steps: one episode), then resumed from
+    the checkpoint in a fresh trainer, training ends with the uninterrupted run's network, bit for bit, and
+    its schedules go on where they stopped (epsilon and lr of every batch as in the uninterrupted run)."""
+    args = dict(total_frames=64 * 100 * 10, steps_per_batch=100, updates_per_batch=4)
+    logged_whole, logged_parts = [], []
+    whole = small_trainer(q_cache, **args, log=lambda m, step: logged_whole.append((step, m)))
+    whole.train()
+    assert whole.segment_batches == 5
 
-    def stop_after_two(done, total):
-        if done == 2 * 64 * 25:
-            raise Stop
-
-    interrupted = small_trainer(q_cache, total_frames=64 * 25 * 4, progress=stop_after_two)
-    with pytest.raises(Stop):
-        interrupted.train()
-    assert interrupted.step == 2
-    path = interrupted.save_checkpoint(tmp_path / "half.pt")
-
-    logged = []
-    resumed = small_trainer(q_cache, total_frames=64 * 25 * 4, log=lambda m, step: logged.append((step, m)))
+    path = tmp_path / "checkpoint.pt"
+    stopping = small_trainer(q_cache, **args, checkpoint_path=path, stop=lambda: signal.SIGTERM,
+                             log=lambda m, step: logged_parts.append((step, m)))
+    with pytest.raises(Interrupted, match=r"SIGTERM during AdaptDQN training at batch 5 of 10"):
+        stopping.train()
+    assert torch.load(path, weights_only=True)["step"] == 5
+    resumed = small_trainer(q_cache, **args, checkpoint_path=path, log=lambda m, step: logged_parts.append((step, m)))
     resumed.load_checkpoint(path)
     resumed.train()
-    assert [step for step, _ in logged] == [3, 4]
-    assert [m["train/epsilon"] for _, m in logged] == pytest.approx([1.0 - 0.99 * 2 / 3, 0.01])
-    assert logged[-1][1]["train/lr"] == pytest.approx(3e-4)
+    for a, b in zip(whole.q_network.state_dict().values(), resumed.q_network.state_dict().values()):
+        assert torch.equal(a, b)
+    assert [(step, m["train/loss"], m["train/epsilon"], m["train/lr"]) for step, m in logged_parts] == \
+        [(step, m["train/loss"], m["train/epsilon"], m["train/lr"]) for step, m in logged_whole]
+    assert logged_whole[0][1]["train/epsilon"] == 1.0 and logged_whole[-1][1]["train/epsilon"] == pytest.approx(0.01)
+    assert logged_whole[0][1]["train/lr"] == 3e-3 and logged_whole[-1][1]["train/lr"] == pytest.approx(3e-4)
+    assert torch.load(path, weights_only=True)["step"] == 10  # the last checkpoint is the finished network
+
+
+def test_a_resume_with_another_budget_or_a_checkpoint_off_a_segment_is_refused(q_cache, tmp_path):
+    trainer = small_trainer(q_cache, total_frames=64 * 100 * 5, steps_per_batch=100, updates_per_batch=2)
+    trainer.train()
+    path = trainer.save_checkpoint(tmp_path / "checkpoint.pt")
+    longer = small_trainer(q_cache, total_frames=64 * 100 * 10, steps_per_batch=100, updates_per_batch=2)
+    with pytest.raises(ValueError, match=r"algo\.train\.total_frames: 32000 in the checkpoint, 64000 here"):
+        longer.load_checkpoint(path)
+    with pytest.raises(ValueError, match=r"algo\.train\.checkpoint_every must be null or a multiple of 5"):
+        small_trainer(q_cache, steps_per_batch=100, checkpoint_every=7)
+    state = torch.load(path, weights_only=True)
+    state["step"] = 3  # not where every episode has ended
+    torch.save(state, path)
+    trainer = small_trainer(q_cache, total_frames=64 * 100 * 5, steps_per_batch=100, updates_per_batch=2)
+    trainer.load_checkpoint(path)
+    with pytest.raises(ValueError, match="not at the end of a segment"):
+        trainer.train()
 
 
 def test_td_checkpoint_keeps_the_target_network(q_cache, tmp_path):
     trainer = small_trainer(q_cache, target="td", total_frames=64 * 25 * 2, replay_size=10_000)
     trainer.train()
     path = trainer.save_checkpoint(tmp_path / "td.pt")
-    fresh = small_trainer(q_cache, target="td", seed=7, total_frames=64 * 25 * 2, replay_size=10_000)
+    fresh = small_trainer(q_cache, target="td", total_frames=64 * 25 * 2, replay_size=10_000)
     fresh.load_checkpoint(path)
     for k, v in trainer.loss_module.target_value_network_params.flatten_keys().items():
         assert torch.equal(v, fresh.loss_module.target_value_network_params.flatten_keys()[k])
-    with pytest.raises(ValueError, match="target='td'"):
+    with pytest.raises(ValueError, match=r"algo\.train\.target: 'td' in the checkpoint, 'qstar' here"):
         small_trainer(q_cache).load_checkpoint(path)
 
 
@@ -413,5 +439,6 @@ def test_a_planted_pickle_is_not_run_and_is_refused(tmp_path):
 
 
 def test_a_diverging_run_stops_with_the_batch_and_the_remedy(q_cache):
-    with pytest.raises(FloatingPointError, match=r"diverged: the loss is (nan|inf) at batch \d+ of 20 .* lower algo\.train\.lr"):
+    with pytest.raises(FloatingPointError,
+                       match=r"diverged: the loss is (nan|inf) at batch \d+ of 20 .* lower algo\.train\.lr"):
         small_trainer(q_cache, lr=1e12, lr_final=1e11).train()

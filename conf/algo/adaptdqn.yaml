@@ -7,8 +7,10 @@ name: adaptdqn
 train:
   _target_: rp_torchrl.algos.adaptdqn
   target: qstar             # qstar (the paper: regress the 5 outputs on Q*_theta_iter) | td (DQNLoss, replay, target)
-  checkpoint: null          # a checkpoint.pt of an earlier run: evaluated as is, or resumed with resume=true
-  resume: false
+  checkpoint: null          # a checkpoint.pt of another run: evaluated as is, or trained on with algo.train.resume=true
+  resume: false             # (a killed run continues in its own folder with the top-level resume=true)
+  checkpoint_every: null    # batches between checkpoints of the run folder's checkpoint.pt (null: every
+                            # episode, 20 batches; a multiple of that), also written at SIGTERM / Ctrl-C
   total_frames: 12000000    # env steps of the budget (468 batches; about 2 minutes of training here, docs/policies.md)
   num_envs: 1024            # instances of the batched GatheringEnv, each with its own theta_iter
   steps_per_batch: 25

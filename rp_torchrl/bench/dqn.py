@@ -3,7 +3,7 @@
 Figures:
 
 * seconds per training batch of Adam steps (the trainer's default ``updates_per_batch`` x
-  ``minibatch_size``): the trainer's path (:class:`~rp_torchrl.policies.dqn_training.RegressionStep`:
+  ``minibatch_size``): the trainer's path (:class:`~rp_torchrl.training.RegressionStep`:
   first layer from the cells, the backward pass written out, the fused Adam kernel; minibatches
   gathered once per batch) against the update step the trainer had before
   (:func:`reference_update_batch`: the network on the 52 one-hot inputs, autograd, single-tensor
@@ -23,7 +23,7 @@ from torch import nn
 
 from ..game.spec import GameSpec, theta_grid
 from ..policies.dqn import AdaptDQNPolicy, make_q_network
-from ..policies.dqn_training import AdaptDQNTrainer, RegressionStep, make_adam
+from ..training import AdaptDQNTrainer, RegressionStep, make_adam
 from .core import BenchContext, Figure, timed
 
 TARGET_TRAINING_S = 120.0  # the budget a default paper-mode training is held to on this machine

@@ -14,8 +14,11 @@ episodes go; in episode e agent y plays ``s -> psi(s, theta_e)``.
 
 from __future__ import annotations
 
+import hashlib
+import logging
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 import torch
@@ -24,17 +27,20 @@ from torchrl.envs import TransformedEnv
 
 from ..envs.gathering import GatheringEnv
 from ..envs.transforms import ThetaTransform
+from ..files import atomic_write
 from ..game.mdp import gathering_mdp
-from ..game.sampling import PartnerSampler
-from ..game.soft_bellman import soft_bellman_policy
+from ..game.partners import PartnerModel, Population, SoftBellmanPartner, partner_optimal_values
 from ..game.spec import GameSpec, grid_points_per_side, theta_grid
 from ..game.tables import cached, optimal_values, value_table
 from ..inference.base import TypeInference
 from ..inference.run import inference_pass as run_inference_pass
-from ..inference.run import streamed_episodes
+from ..inference.run import population_episodes
 from ..policies.base import TypeConditionedPolicy
-from .results import ProtocolResults
+from ..stop import Interrupted
+from .results import ProtocolResults, curve_statistics
 from .returns import ExpectedReturns
+
+log = logging.getLogger("rp_torchrl")
 
 MODES = ("exact", "rollout")
 # How the exact mode draws x's episodes, part of the inference pass's cache key: a change of the
@@ -59,11 +65,14 @@ class EvalConfig:
     # the I-th), so that a sweep over shards spreads one protocol over many jobs; None: all types.
     # Every partner's random stream is its own, so the merged shards equal the unsharded run.
     shard: str | None = None
+    # The exact mode's scoring keeps its state (totals so far) in the run folder every this many
+    # episodes, so that a killed run resumes there (train.py resume=true).
+    checkpoint_every: int = 100
 
     def __post_init__(self):
         grid_points_per_side(self.type_step, "eval.type_step")
         self.shard_index, self.shard_count = parse_shard(self.shard, len(theta_grid(self.type_step)))
-        for name in ("runs", "episodes"):
+        for name in ("runs", "episodes", "checkpoint_every"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"eval.{name} must be an integer >= 1; got {value!r}")
@@ -144,15 +153,17 @@ def _episodes_per_draw(episodes: int, rows: int, sample_rows: int) -> int:
     return max(1, min(episodes, sample_rows // rows))
 
 
-def _inference_pass(inference: TypeInference, spec: GameSpec, *, partner_policy: torch.Tensor, types: torch.Tensor,
-                    type_keys: torch.Tensor, runs: int, episodes: int, seed: int, sample_rows: int,
+def _inference_pass(inference: TypeInference, spec: GameSpec, *, partner_policy: Population | torch.Tensor,
+                    types: torch.Tensor, type_keys: torch.Tensor, runs: int, episodes: int, seed: int, sample_rows: int,
                     on_episode: Callable[[int, TensorDict], None] | None = None, with_posterior: bool = False,
                     store: bool = False) -> torch.Tensor | None:
     """The test phase seen from the inference module (:func:`~rp_torchrl.inference.run.inference_pass`):
     ``runs`` fresh partners per type (row ``k * runs + r``), then per episode ``on_episode(e, inferred)``
     with what the module emits at the episode's start, then x's sampled episode (x ignores y) and the
-    module's update. ``partner_policy`` (K, C, A) is x's policy per type, ``type_keys`` (K,) each type's
-    index in the protocol's grid: x's moves and any per-partner draw come from streams keyed by it
+    module's update. ``partner_policy`` holds x's tables per partner and episode (the partner model's
+    :class:`~rp_torchrl.game.partners.Population`, sliced to the K types; or one stationary (K, C, A) table
+    per type), ``type_keys`` (K,) each type's index in the protocol's grid: x's moves and any per-partner
+    draw come from streams keyed by it
     (:mod:`rp_torchrl.game.streams`), so a shard of the types gives exactly the whole run's rows.
     With ``store``, returns the estimates (N, E, 2) used in each episode."""
     device, K = types.device, len(types)
@@ -161,8 +172,9 @@ def _inference_pass(inference: TypeInference, spec: GameSpec, *, partner_policy:
     partner_keys = type_keys.to(device).repeat_interleave(runs) * runs + torch.arange(runs, device=device).repeat(K)
     draw = None
     if inference.observes:  # else its estimate ignores x: nothing to sample
-        draw = streamed_episodes(PartnerSampler(partner_policy, spec), type_idx, type_keys=type_keys, runs=runs,
-                                 seed=seed)
+        if isinstance(partner_policy, torch.Tensor):  # one stationary table per type
+            partner_policy = Population(thetas=types, policies=partner_policy, first=torch.arange(K, device=device))
+        draw = population_episodes(partner_policy, spec, type_keys=type_keys, runs=runs, seed=seed)
     callback = None if on_episode is None else (lambda e, inferred: on_episode(e, inferred["x"]))
     out = run_inference_pass({"x": inference}, rows=N, episodes=episodes, draw=draw,
                              per_draw=_episodes_per_draw(episodes, N, sample_rows), true_theta=types[type_idx],
@@ -182,7 +194,8 @@ def _inference_key(inference: TypeInference, spec: GameSpec, types, runs, episod
 def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: GameSpec, cfg: EvalConfig,
                  seed: int = 0, device="cpu", progress_bar: Callable[[int, str], object] | None = None,
                  log: Callable[[dict, int], None] | None = None, sample_rows: int = 20_000,
-                 cache_dir=None) -> ProtocolResults:
+                 cache_dir=None, checkpoint_file: str | Path | None = None, resume: bool = False,
+                 stop: Callable[[], int | None] | None = None, partner: PartnerModel | None = None) -> ProtocolResults:
     """Run the protocol; ``log(curves_at_e, e)`` after each episode e.
 
     ``progress_bar(total, desc)`` makes a bar with ``update()`` (e.g. RunContext.progress_bar).
@@ -190,7 +203,15 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
     uniforms, ``sample_rows * horizon * 8`` bytes, and the episodes, a quarter of that). In the exact
     mode the inference pass does not depend on the policy: for a policy that reads only theta_t it is
     computed once per (inference module, protocol, seed) and kept in ``cache_dir``, so the runs of a
-    sweep share it. ``cfg.shard`` runs a slice of the test types (:func:`shard_type_index`).
+    sweep share it. ``cfg.shard`` runs a slice of the test types (:func:`shard_type_index`). ``partner``: what
+    x really is (a :class:`~rp_torchrl.game.partners.PartnerModel`, docs/partners.md; None: docs/game.md's x,
+    the model the inference assumes); the regret is measured against the best response to x's true table.
+
+    Resuming: there the scoring keeps its state in ``checkpoint_file`` every ``cfg.checkpoint_every``
+    episodes and at a signal (``stop``, a :class:`~rp_torchrl.stop.StopRequest`); with ``resume`` it
+    continues from that file, to the totals of an uninterrupted run. Elsewhere (the posterior-reading
+    policies, no cache, rollouts, the inference pass itself) a signal stops at once and a resumed run
+    starts that part again.
     """
     check_compatible(cfg.mode, inference)
     start = time.perf_counter()
@@ -198,14 +219,20 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
     # computed exactly as in the whole run (a batch-wide stopping rule cannot see other types).
     grid = theta_grid(cfg.type_step, device=device)
     type_keys = shard_type_index(cfg.shard_index, cfg.shard_count, len(grid)).to(device)  # (K,) grid indices
-    types = grid[type_keys]
+    # x's tables (``partner``, docs/partners.md; default docs/game.md's x): the one source of the sampler's,
+    # the env's and the evaluator's x
+    partner = partner if partner is not None else SoftBellmanPartner()
+    partner.check(spec, mode=cfg.mode, grid_size=len(grid), runs=cfg.runs, episodes=cfg.episodes)
+    population = partner.population(grid, spec, runs=cfg.runs, episodes=cfg.episodes).select(type_keys)
+    types = population.types  # (K, 2) the partners' true types: the grid's (partner=off_grid: its draws)
     K, R, E, T = len(types), cfg.runs, cfg.episodes, spec.horizon
     N = K * R
     type_idx = torch.arange(K, device=device).repeat_interleave(R)  # row n = k * R + r
-    partner_policy = soft_bellman_policy(grid, spec).policy  # x's policy per type of the grid, (K_grid, C, A)
-    mdps = gathering_mdp(grid, spec, partner_policy).select(type_keys)
-    partner_policy = partner_policy[type_keys]
-    optimal_G = optimal_values(grid, spec, "G", cache_dir=cache_dir).to(device)[type_keys]  # G_k(pi*_k), (K,)
+    partner_policy = population  # x's tables per partner and episode (bank (M, C, A) and schedule)
+    mdps = gathering_mdp(population.thetas, spec, population.policies).select(population.first)  # y's true MDPs
+    # G_k(pi*_k), (K,): the best response to x's true table (the model's: the cached table)
+    optimal_G = (optimal_values(grid, spec, "G", cache_dir=cache_dir).to(device)[type_keys] if population.is_model
+                 else partner_optimal_values(population, spec, cache_dir=cache_dir).to(device)[population.first])
     totals = torch.full((N, E), float("nan"), dtype=torch.float64, device=device)  # NaN: not scored
     thetas = torch.empty(N, E, 2, dtype=torch.float64, device=device)
     curves = _CurveLogger(optimal_G, types, K, R, log)
@@ -214,7 +241,7 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
     if cfg.mode == "exact":
         # With a cache, a pool's whole (type, member) table of G is computed once and shared
         # (the posterior-aware policies build the same table for their regrets).
-        full = None if cache_dir is None else (
+        full = None if cache_dir is None or not population.is_model else (
             lambda cands: value_table(cands, grid, spec, "G", cache_dir=cache_dir)[type_keys.cpu()])
         returns = ExpectedReturns(mdps, T, full_table=full)
         last = {}
@@ -251,6 +278,7 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
             progress = bar(E, "test phase (exact)")
 
             def on_episode(e, inferred):
+                _stop_now(stop, "during the test phase (it starts again on resume)")
                 score(e, inferred)
                 if progress is not None:
                     progress.update(1)
@@ -259,22 +287,42 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
         else:
             def compute():
                 progress = bar(E, "test phase: inference (exact)")
-                tick = None if progress is None else (lambda e, inferred: progress.update(1))
+
+                def tick(e, inferred):
+                    _stop_now(stop, "during the test phase's inference pass (it starts again on resume)")
+                    if progress is not None:
+                        progress.update(1)
+
                 return _inference_pass(inference, spec, **pass_args, on_episode=tick, store=True).cpu()
 
-            key = _inference_key(inference, spec, types, R, E, seed, STREAMS, device)
+            key = _inference_key(inference, spec, types, R, E, seed, STREAMS, device) + population.key  # x's model too
             inferred_thetas = cached("inference_pass", key, compute, cache_dir).to(device)
             progress = bar(E, "test phase: returns (exact)")
-            for e in range(E):
+            state = None if checkpoint_file is None else _ScoringState(
+                checkpoint_file, fingerprint=_scoring_fingerprint(key, policy, cfg))
+            first = state.restore(totals, thetas, last) if state is not None and resume else 0
+            if progress is not None and first:
+                progress.update(first)
+            for e in range(first, E):
                 score(e, TensorDict(theta_t=inferred_thetas[:, e], batch_size=[N]))
                 if progress is not None:
                     progress.update(1)
+                signum = stop() if stop is not None else None
+                if state is not None and e + 1 < E and (signum is not None or (e + 1) % cfg.checkpoint_every == 0):
+                    state.save(e + 1, totals, thetas, last)
+                if signum is not None and e + 1 < E:
+                    kept = f"; {checkpoint_file} holds the totals so far" if state is not None else ""
+                    raise Interrupted(signum, f"in the test phase after episode {e + 1} of {E}{kept}")
+            if state is not None:
+                state.remove()
     else:
         progress = bar(E, "test phase (rollout)")
-        env = TransformedEnv(GatheringEnv(spec, batch_size=N, theta=types[type_idx], seed=seed, device=device),
+        env = TransformedEnv(GatheringEnv(spec, batch_size=N, theta=types[type_idx], seed=seed, device=device,
+                                          partner=None if population.is_model else population),
                              ThetaTransform(inference))
         td = env.reset()
         for e in range(E):
+            _stop_now(stop, "during the test phase (it starts again on resume)")
             thetas[:, e] = td["theta_t"].to(torch.float64)
             total = torch.zeros(N, dtype=torch.float64, device=device)
             for _ in range(T):
@@ -293,6 +341,65 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
                            type_index=type_keys.cpu(), grid_size=len(grid), shard=cfg.shard)
 
 
+def _stop_now(stop: Callable[[], int | None] | None, where: str) -> None:
+    """Raise Interrupted if a signal arrived (for the parts with nothing to save)."""
+    signum = stop() if stop is not None else None
+    if signum is not None:
+        raise Interrupted(signum, where)
+
+
+def _scoring_fingerprint(inference_key: tuple, policy: TypeConditionedPolicy, cfg: EvalConfig) -> str:
+    """What the scoring's totals depend on: the inference pass, the policy's parameters and buffers, the
+    protocol. A state saved for anything else is not resumed."""
+    h = hashlib.sha256(repr(inference_key).encode())
+    for name, tensor in sorted(policy.state_dict().items()):
+        h.update(name.encode())
+        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    h.update(repr((type(policy).__qualname__, cfg.type_step, cfg.runs, cfg.episodes, cfg.scored, cfg.shard)).encode())
+    return h.hexdigest()
+
+
+class _ScoringState:
+    """The exact mode's scoring between blocks of episodes, in one file: the totals and estimates of the
+    episodes done, and the last scored estimate and G of every row (which the next episode reuses for
+    the rows whose estimate did not change). Written atomically; read with ``weights_only=True``."""
+
+    def __init__(self, path: str | Path, *, fingerprint: str):
+        self.path, self.fingerprint = Path(path), fingerprint
+
+    def save(self, episodes_done: int, totals: torch.Tensor, thetas: torch.Tensor, last: dict) -> None:
+        state = {"fingerprint": self.fingerprint, "episodes_done": episodes_done,
+                 "totals": totals[:, :episodes_done].cpu(), "thetas": thetas[:, :episodes_done].cpu(),
+                 **{f"last_{k}": v.cpu() for k, v in last.items()}}
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(self.path, lambda f: torch.save(state, f))
+
+    def restore(self, totals: torch.Tensor, thetas: torch.Tensor, last: dict) -> int:
+        """Fill what was saved into ``totals``, ``thetas`` and ``last``; return the episodes done (0: none)."""
+        if not self.path.is_file():
+            return 0
+        try:
+            state = torch.load(self.path, map_location="cpu", weights_only=True)
+            done = int(state["episodes_done"])
+            same = state["fingerprint"] == self.fingerprint and tuple(state["totals"].shape) == (len(totals), done)
+        except Exception as error:  # noqa: BLE001 - any damage: the file is only a shortcut, start again
+            log.warning("test phase state %s cannot be read (%s): scoring from episode 1", self.path, error)
+            return 0
+        if not same:
+            log.warning("test phase state %s belongs to another policy or protocol: scoring from episode 1", self.path)
+            return 0
+        totals[:, :done] = state["totals"].to(totals.device)
+        thetas[:, :done] = state["thetas"].to(thetas.device)
+        for key in ("theta", "G"):
+            if f"last_{key}" in state:
+                last[key] = state[f"last_{key}"].to(totals.device)
+        log.info("test phase: resuming after episode %d of %d (%s)", done, totals.shape[1], self.path)
+        return done
+
+    def remove(self) -> None:
+        self.path.unlink(missing_ok=True)
+
+
 class _CurveLogger:
     """Per-episode figures of the protocol, forwarded to a ``log(metrics, step)`` callback."""
 
@@ -303,13 +410,7 @@ class _CurveLogger:
         if self.log is None:
             return
         per_type = totals[:, e].reshape(self.K, self.R).mean(1)
-        regret = self.optimal - per_type
         err = (thetas[:, e] - self.types.repeat_interleave(self.R, 0)).norm(dim=-1).reshape(self.K, self.R).mean(1)
-        self.log({
-            "eval/total_reward_avg": per_type.mean().item(),
-            "eval/total_reward_worst": per_type.min().item(),
-            "eval/regret_avg": regret.mean().item(),
-            "eval/regret_worst": regret.max().item(),
-            "eval/inference_error_avg": err.mean().item(),
-            "eval/inference_error_worst": err.max().item(),
-        }, e + 1)
+        run_means = {"total_reward": per_type, "regret": self.optimal - per_type, "inference_error": err}
+        statistics = curve_statistics(run_means)  # the one definition, shared with the results and the report
+        self.log({f"eval/{key}": value.item() for key, value in statistics.items()}, e + 1)

@@ -9,7 +9,7 @@ the 5 action values. It is built from TorchRL parts: :class:`torchrl.modules.MLP
 The network may predict scaled values ``scale * Q`` (training uses ``scale = 1 - gamma``, which
 docs/game.md allows): a positive factor changes no greedy action.
 
-Training lives in :mod:`rp_torchrl.policies.dqn_training`; this module holds what a trained
+Training lives in :mod:`rp_torchrl.training.adaptdqn`; this module holds what a trained
 network needs at test time: :class:`AdaptDQNPolicy` and the checkpoint helpers.
 """
 
@@ -253,7 +253,7 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
     @classmethod
     def from_checkpoint(cls, path: str | Path, spec: GameSpec | None = None, device: torch.device | str = "cpu",
                         **kwargs) -> "AdaptDQNPolicy":
-        """The greedy policy of the network saved in a checkpoint of :class:`AdaptDQNTrainer`."""
+        """The greedy policy of the network saved in a checkpoint of :class:`~rp_torchrl.training.AdaptDQNTrainer`."""
         ckpt = load_checkpoint_file(path, device)
         if spec is not None and "game" in ckpt:
             check_game(ckpt["game"], spec)

@@ -27,7 +27,8 @@ class PoolPolicy(TypeConditionedPolicy):
         super().__init__(spec, **keys)
         points = check_theta(torch.as_tensor(points, dtype=torch.float64), "pool points").reshape(-1, 2)
         if tables.shape != (len(points), self.spec.num_states):
-            raise ValueError(f"tables must have shape (K, S) = ({len(points)}, {self.spec.num_states}); got {tuple(tables.shape)}")
+            raise ValueError(f"tables must have shape (K, S) = ({len(points)}, {self.spec.num_states}); "
+                             f"got {tuple(tables.shape)}")
         self.register_buffer("points", points)
         self.register_buffer("tables", tables.long())
 

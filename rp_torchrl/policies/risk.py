@@ -54,10 +54,12 @@ def check_posterior(posterior: torch.Tensor, size: int, name: str = "theta_poste
         raise ValueError(f"{name} must be a tensor of shape (N, {size}); got {type(posterior).__name__}")
     if posterior.ndim == 0 or posterior.shape[-1] != size:
         raise ValueError(f"{name} must have {size} weights per row (one per grid point of the regret table); "
-                         f"got shape {tuple(posterior.shape)} — is the inference grid the one the policy was built for?")
+                         f"got shape {tuple(posterior.shape)} — is the inference grid the one the policy was "
+                         "built for?")
     posterior = posterior.to(torch.float64)
     if torch.isnan(posterior).any():
-        raise ValueError(f"{name} must not contain NaN weights; got NaN in {int(torch.isnan(posterior).any(-1).sum())} row(s)")
+        raise ValueError(f"{name} must not contain NaN weights; "
+                         f"got NaN in {int(torch.isnan(posterior).any(-1).sum())} row(s)")
     if torch.isinf(posterior).any():
         raise ValueError(f"{name} must be finite; got infinite weights")
     if (posterior < 0).any():
@@ -70,7 +72,8 @@ def check_posterior(posterior: torch.Tensor, size: int, name: str = "theta_poste
 
 def check_level(level: float) -> float:
     """A credible level in (0, 1]."""
-    if isinstance(level, bool) or not isinstance(level, (int, float)) or not math.isfinite(level) or not 0.0 < level <= 1.0:
+    if (isinstance(level, bool) or not isinstance(level, (int, float)) or not math.isfinite(level)
+            or not 0.0 < level <= 1.0):
         raise ValueError(f"algo.level (the credible set's mass) must be a number in (0, 1]; got {level!r}")
     return float(level)
 
@@ -179,9 +182,11 @@ class RiskPoolPolicy(TypeConditionedPolicy):
         points = check_theta(torch.as_tensor(candidate_points, dtype=torch.float64), "candidate points").reshape(-1, 2)
         K, P, S = len(grid), len(points), self.spec.num_states
         if candidate_tables.shape != (P, S):
-            raise ValueError(f"candidate_tables must have shape (P, S) = ({P}, {S}); got {tuple(candidate_tables.shape)}")
+            raise ValueError(f"candidate_tables must have shape (P, S) = ({P}, {S}); "
+                             f"got {tuple(candidate_tables.shape)}")
         if regret.shape != (K, P):
-            raise ValueError(f"regret must have shape (grid points, candidates) = ({K}, {P}); got {tuple(regret.shape)}")
+            raise ValueError(f"regret must have shape (grid points, candidates) = ({K}, {P}); "
+                             f"got {tuple(regret.shape)}")
         if not torch.isfinite(regret).all():
             raise ValueError("regret must be finite")
         self.rule, self.level, self.update = rule, check_level(level), update
@@ -195,9 +200,9 @@ class RiskPoolPolicy(TypeConditionedPolicy):
         self._held: torch.Tensor | None = None  # the choice held through the current episode, per env row
 
     @classmethod
-    def from_grids(cls, grid_step: float | None = None, grid_points=None, eps: float = 0.25, spec: GameSpec | None = None,
-                   rule: str | None = None, level: float = 0.99, update: str = "episode", cache_dir=None,
-                   inference=None, **keys) -> "RiskPoolPolicy":
+    def from_grids(cls, grid_step: float | None = None, grid_points=None, eps: float = 0.25,
+                   spec: GameSpec | None = None, rule: str | None = None, level: float = 0.99, update: str = "episode",
+                   cache_dir=None, inference=None, **keys) -> "RiskPoolPolicy":
         """Candidates: the best responses of Theta_eps (eps = 0.1: all those of Theta_0.1). Posterior
         grid: the grid of ``inference`` where given, else ``grid_points``, else Theta_grid_step,
         else Theta_0.1 (BayesInference's default); ``grid_points`` / ``grid_step`` given together
@@ -312,8 +317,8 @@ def check_same_grid(grid: torch.Tensor, inference_grid: torch.Tensor, tol: float
                          "must match inference.grid_step / grid_points)")
     gap = (grid - inference_grid).abs().amax().item()
     if gap > tol:
-        raise ValueError(f"the regret table's grid differs from the inference module's (largest gap {gap:.3g}; same size, "
-                         "other points or order): build the policy on the inference grid")
+        raise ValueError(f"the regret table's grid differs from the inference module's (largest gap {gap:.3g}; "
+                         "same size, other points or order): build the policy on the inference grid")
 
 
 class MinimaxPoolPolicy(RiskPoolPolicy):

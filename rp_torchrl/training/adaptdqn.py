@@ -20,6 +20,9 @@ and no greedy action changes.
 
 from __future__ import annotations
 
+import hashlib
+import logging
+import math
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -33,13 +36,16 @@ from torchrl.objectives import DQNLoss, SoftUpdate
 
 from ..envs import GatheringEnv, GridTheta, ThetaTransform
 from ..files import atomic_write
+from ..stop import Interrupted
 from ..game.spec import GameSpec, grid_points_per_side, theta_grid
 from ..game.tables import best_responses, default_cache_dir
 from ..inference.base import OracleInference
-from .dqn import (CHECKPOINT_FORMAT, AdaptDQNPolicy, architecture, check_architecture, check_game,
+from ..policies.dqn import (CHECKPOINT_FORMAT, AdaptDQNPolicy, architecture, check_architecture, check_game,
                   load_checkpoint_file, make_exploration_policy, make_q_network, make_qvalue_actor)
 
 TRAINING_TARGETS = ("qstar", "td")
+
+log = logging.getLogger("rp_torchrl")
 
 LogFn = Callable[[dict[str, float], int], None]
 ProgressFn = Callable[[int, int], None]
@@ -129,8 +135,8 @@ class RegressionStep:
     layer from the cells, no one-hot inputs) and the backward pass is written out, without an
     autograd graph: the network is four small Linear layers, so per step the graph's bookkeeping
     costs more than the arithmetic. The first layer's weight gradient is two ``index_add_`` of the
-    (B, H) gradient into the one-hot columns plus a (2, B) x (B, H) product for theta's columns. The gradients equal autograd's to float32
-    round-off (tests/test_dqn.py); the update is :class:`FusedAdamStep`.
+    (B, H) gradient into the one-hot columns plus a (2, B) x (B, H) product for theta's columns. The
+    gradients equal autograd's to float32 round-off (tests/test_dqn.py); the update is :class:`FusedAdamStep`.
     """
 
     def __init__(self, q_network: nn.Module, optimizer: torch.optim.Adam):
@@ -194,39 +200,44 @@ class AdaptDQNTrainer:
     """Trains the AdaptDQN network; holds the network, the optimiser and the training step.
 
     Budget: ``total_frames`` env steps, collected in batches of ``num_envs * steps_per_batch``
-    steps (``num_envs`` instances advance ``steps_per_batch`` steps each; episodes run on across
-    batches). After each batch, ``updates_per_batch`` Adam steps on minibatches of
-    ``minibatch_size`` (qstar: drawn from the batch just collected; td: from the replay buffer).
-    The learning rate follows a cosine from ``lr`` to ``lr_final`` over training; epsilon falls
-    linearly from ``eps_init`` to ``eps_end`` over training (the EGreedyModule's epsilon is set from
-    that schedule before each batch, so a resumed run continues it).
+    steps (``num_envs`` instances advance ``steps_per_batch`` steps each). After each batch,
+    ``updates_per_batch`` Adam steps on minibatches of ``minibatch_size`` (qstar: drawn from the
+    batch just collected; td: from the replay buffer). The learning rate follows a cosine from ``lr``
+    (the first batch) to ``lr_final`` (the last); epsilon falls linearly from ``eps_init`` to
+    ``eps_end`` over the same batches.
 
-    The defaults were chosen by measurement (docs/policies.md): 12M env steps in 468 batches of
-    1024 envs x 25 steps, 256 Adam steps of 1024 per batch (about 120k in all), lr 1e-2 -> 1e-5;
-    about 2 minutes of CPU on the project's 2-core machine in paper mode. What decides the score
-    is precision: the types that score worst have a fruit worth 0.1, where staying on or stepping
-    onto it gains only about 1e-3 in (1 - gamma) Q, so the number of small Adam steps matters
-    most; the env steps are cut from the earlier 16M to 12M with the Adam steps kept (at 8M one
-    seed fell below the target's minimum), and the collection is about a third of the time.
+    Training runs in *segments* of whole episodes: every instance starts its episodes together and
+    each lasts ``horizon`` steps, so after ``segment_batches`` batches (lcm(horizon, steps_per_batch) /
+    steps_per_batch; 20 at the defaults) every episode has just ended. Each segment starts a fresh
+    env and collector whose random draws (types, moves, exploration, minibatches) are seeded by
+    (``seed``, segment) alone. The state between segments is therefore the network, the optimiser,
+    the lr schedule and the step, all in the checkpoint: a run resumed from any checkpoint ends with
+    the network of the uninterrupted run, bit for bit on CPU (paper mode; ``td`` mode's replay buffer
+    is not checkpointed, so a resumed ``td`` run refills it and differs).
 
-    Paper mode's update step is :class:`RegressionStep`: the first layer from the cells (no
-    one-hot inputs), the backward pass written out and the fused Adam kernel; the minibatches of
-    a batch are gathered with one index op per tensor. ``td`` mode keeps TorchRL's ``DQNLoss`` and
-    autograd, with the same fused Adam step.
+    Checkpoints: with ``checkpoint_path``, after every ``checkpoint_every`` batches (a multiple of
+    ``segment_batches``; None: every segment) and at the end. With ``stop`` (a
+    :class:`~rp_torchrl.stop.StopRequest`), a SIGTERM or SIGINT ends training at the end of the
+    current segment, after its checkpoint, with :class:`~rp_torchrl.stop.Interrupted`.
+
+    Paper mode's update step is :class:`RegressionStep`: the first layer from the cells (no one-hot
+    inputs), the backward pass written out and the fused Adam kernel; the minibatches of a batch are
+    gathered with one index op per tensor. ``td`` mode keeps TorchRL's ``DQNLoss`` and autograd, with
+    the same fused Adam step. The defaults and what decides the score are in docs/policies.md.
 
     Hooks: ``log(metrics, step)`` after every ``log_every`` batches with the training loss,
     epsilon, learning rate and env steps per second; ``progress(frames_done, total_frames)``
-    after every batch. Nothing is printed.
+    after every batch. Nothing is printed. ``num_threads`` (CPU only) sets torch's intra-op threads
+    during :meth:`train` and restores them after (the network is too small to gain from more).
 
-    ``seed`` fixes the network's initialisation, the env's randomness and exploration: two
-    runs with the same arguments on the same device give the same network. ``num_threads``
-    (CPU only) sets torch's intra-op threads during :meth:`train` and restores them after: on
-    this project's 2 shared cores one thread was up to 27x faster than two (threads spin
-    against the other jobs), and the network is too small to gain from more.
+    Examples:
+        >>> trainer = AdaptDQNTrainer(total_frames=51_200, num_envs=256, updates_per_batch=4)
+        >>> policy = trainer.train()  # an AdaptDQNPolicy: greedy actions of the trained network
     """
 
     def __init__(
         self,
+        *,
         target: str = "qstar",
         total_frames: int = 12_000_000,
         num_envs: int = 1024,
@@ -247,31 +258,59 @@ class AdaptDQNTrainer:
         num_threads: int | None = 1,
         use_cache: bool = True,
         cache_dir: str | Path | None = None,
+        checkpoint_path: str | Path | None = None,
+        checkpoint_every: int | None = None,
+        stop: Callable[[], int | None] | None = None,
         log: LogFn | None = None,
         progress: ProgressFn | None = None,
-        log_every: int = 10,
+        log_every: int = 1,
     ):
         if target not in TRAINING_TARGETS:
-            raise ValueError(f"target must be one of {TRAINING_TARGETS}; got {target!r}")
+            raise ValueError(f"algo.train.target must be one of {TRAINING_TARGETS}; got {target!r}")
         for name, value in (("total_frames", total_frames), ("num_envs", num_envs),
                             ("steps_per_batch", steps_per_batch),
                             ("updates_per_batch", updates_per_batch), ("minibatch_size", minibatch_size),
                             ("replay_size", replay_size), ("log_every", log_every)):
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1; got {value!r}")
+                raise ValueError(f"algo.train.{name} must be an integer >= 1; got {value!r}")
+        for name, value in (("lr", lr), ("lr_final", lr_final), ("eps_init", eps_init), ("eps_end", eps_end),
+                            ("target_update_tau", target_update_tau)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"algo.train.{name} must be a finite number; got {value!r}")
+        if target_scale is not None and (isinstance(target_scale, bool) or not isinstance(target_scale, (int, float))
+                                         or not math.isfinite(target_scale) or target_scale <= 0):
+            raise ValueError(f"algo.train.target_scale must be null (1 - gamma) or a finite number > 0 (the network "
+                             f"predicts target_scale * Q; a sign change would flip every greedy action); "
+                             f"got {target_scale!r}")
+        if num_threads is not None and (not isinstance(num_threads, int) or isinstance(num_threads, bool)
+                                        or num_threads < 1):
+            raise ValueError(f"algo.train.num_threads must be null or an integer >= 1; got {num_threads!r}")
         if not (0.0 <= eps_end <= eps_init <= 1.0):
-            raise ValueError(f"epsilon must fall: need 0 <= eps_end <= eps_init <= 1; got {eps_init!r} -> {eps_end!r}")
+            raise ValueError("epsilon must fall: need 0 <= algo.train.eps_end <= algo.train.eps_init <= 1; "
+                             f"got {eps_init!r} -> {eps_end!r}")
         if not (lr > 0 and 0 <= lr_final <= lr):
-            raise ValueError(f"need lr > 0 and 0 <= lr_final <= lr; got lr={lr!r}, lr_final={lr_final!r}")
+            raise ValueError(f"need algo.train.lr a number > 0 and 0 <= algo.train.lr_final <= lr; got lr={lr!r}, "
+                             f"lr_final={lr_final!r}")
         if not (0.0 < target_update_tau <= 1.0):
-            raise ValueError(f"target_update_tau must be in (0, 1]; got {target_update_tau!r}")
-        grid_points_per_side(train_grid_step, "train_grid_step")
+            raise ValueError(f"algo.train.target_update_tau must be in (0, 1]; got {target_update_tau!r}")
+        grid_points_per_side(train_grid_step, "algo.train.train_grid_step")
         self.spec = spec if spec is not None else GameSpec()
         self.target = target
         self.frames_per_batch = num_envs * steps_per_batch
         self.num_batches = max(1, total_frames // self.frames_per_batch)
         self.total_frames = self.num_batches * self.frames_per_batch  # rounded down to whole batches
         self.num_envs, self.steps_per_batch = num_envs, steps_per_batch
+        self.segment_batches = math.lcm(self.spec.horizon, steps_per_batch) // steps_per_batch
+        if checkpoint_every is None:
+            checkpoint_every = self.segment_batches
+        if (not isinstance(checkpoint_every, int) or isinstance(checkpoint_every, bool) or checkpoint_every < 1
+                or checkpoint_every % self.segment_batches):
+            raise ValueError(f"algo.train.checkpoint_every must be null or a multiple of {self.segment_batches} "
+                             f"(the batches of one episode: a checkpoint falls where every episode has ended); "
+                             f"got {checkpoint_every!r}")
+        self.checkpoint_every = checkpoint_every
+        self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
+        self.stop = stop
         self.updates_per_batch, self.minibatch_size = updates_per_batch, minibatch_size
         self.lr, self.lr_final = float(lr), float(lr_final)
         self.eps_init, self.eps_end = float(eps_init), float(eps_end)
@@ -292,13 +331,15 @@ class AdaptDQNTrainer:
             self.loss_module.make_value_estimator(gamma=self.spec.gamma)
             self.target_updater = SoftUpdate(self.loss_module, tau=self.target_update_tau)
         self.optimizer = make_adam(self.q_network.parameters(), self.lr)
-        self.lr_scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=self.num_batches,
-                                                                       eta_min=self.lr_final)
+        # the cosine reaches lr_final at the last batch: the scheduler steps after each batch, so its
+        # period is the number of steps between the first batch and the last
+        self.lr_scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
+            self.optimizer, T_max=max(1, self.num_batches - 1), eta_min=self.lr_final)
         self.step = 0  # collected batches trained on so far
 
     # ------------------------------------------------------------------ config
     def config(self) -> dict[str, Any]:
-        """The arguments that define a training run (stored in checkpoints)."""
+        """The arguments that define a training run (stored in checkpoints; a resume must match them)."""
         return {
             "target": self.target, "total_frames": self.total_frames, "num_envs": self.num_envs,
             "steps_per_batch": self.steps_per_batch, "updates_per_batch": self.updates_per_batch,
@@ -313,11 +354,17 @@ class AdaptDQNTrainer:
         frac = min(1.0, step / max(1, self.num_batches - 1))
         return self.eps_init + frac * (self.eps_end - self.eps_init)
 
+    def segment_seed(self, segment: int, stream: str) -> int:
+        """The seed of one random stream (``"env"`` or ``"train"``) of one segment: a function of
+        (seed, segment) only, so a resumed run draws what the uninterrupted run drew."""
+        digest = hashlib.sha256(f"rp_torchrl/adaptdqn/{self.seed}/{segment}/{stream}".encode()).digest()
+        return int.from_bytes(digest[:8], "little") & (2**63 - 1)
+
     # ------------------------------------------------------------------ pipeline
-    def make_env(self) -> TransformedEnv:
+    def make_env(self, seed: int | None = None) -> TransformedEnv:
         """GatheringEnv (a new type from Theta_step at every reset) behind ThetaTransform(OracleInference)."""
         base = GatheringEnv(self.spec, batch_size=self.num_envs, theta_sampler=GridTheta(self.train_grid_step),
-                            device=self.device, seed=self.seed + self.step)  # a resumed run continues with new draws
+                            device=self.device, seed=self.seed if seed is None else seed)
         return TransformedEnv(base, ThetaTransform(OracleInference(self.spec)))
 
     def policy(self) -> AdaptDQNPolicy:
@@ -339,71 +386,48 @@ class AdaptDQNTrainer:
     def _train(self) -> None:
         if self.step >= self.num_batches:
             return
-        torch.manual_seed(self.seed + 1 + self.step)  # exploration and minibatch draws
-        C = self.spec.num_cells
-        env = self.make_env()
+        if self.step % self.segment_batches:
+            raise ValueError(f"a checkpoint at batch {self.step} is not at the end of a segment of "
+                             f"{self.segment_batches} batches: it cannot be resumed exactly")
         exploration = make_exploration_policy(self.actor, annealing_num_steps=max(1, self.num_batches - 1),
                                               eps_init=self.eps_init, eps_end=self.eps_end, device=self.device)
-        egreedy = exploration[-1]
-        egreedy.eps.fill_(self.epsilon(self.step))  # a resumed run goes on where the schedule stopped
-        remaining = self.num_batches - self.step
-        collector = Collector(env, exploration, frames_per_batch=self.frames_per_batch,
-                              total_frames=remaining * self.frames_per_batch, device=self.device,
-                              auto_register_policy_transforms=False)
-        if self.target == "qstar":
-            q_star = grid_q_star(self.train_grid_step, self.spec, self.cache_dir)
-            q_target_table = (self.target_scale * q_star).to(device=self.device, dtype=torch.float32)  # (K, S, A)
-            regression_step = RegressionStep(self.q_network, self.optimizer)
-        else:
-            params = list(self.q_network.parameters())
-            adam = FusedAdamStep(self.optimizer)
-            replay = TensorDictReplayBuffer(storage=LazyTensorStorage(self.replay_size, device=self.device),
-                                            batch_size=self.minibatch_size)
+        update = self._regression_update() if self.target == "qstar" else self._td_update()
+        while self.step < self.num_batches:
+            self._train_segment(self.step // self.segment_batches, exploration, update)
+            done = self.step >= self.num_batches
+            signum = self.stop() if self.stop is not None else None
+            if self.checkpoint_path is not None and (done or signum is not None
+                                                     or self.step % self.checkpoint_every == 0):
+                self.save_checkpoint(self.checkpoint_path)
+            if signum is not None and not done:
+                saved = f"; {self.checkpoint_path} holds it" if self.checkpoint_path is not None else ""
+                raise Interrupted(signum, f"during AdaptDQN training at batch {self.step} of {self.num_batches}{saved}")
 
-        t_last, frames_since = time.perf_counter(), 0
-        losses = []
+    def _train_segment(self, segment: int, exploration, update: Callable[[Any], list[torch.Tensor]]) -> None:
+        """One segment: a fresh env and collector seeded by (seed, segment), then its batches."""
+        batches = min(self.segment_batches, self.num_batches - self.step)
+        torch.manual_seed(self.segment_seed(segment, "train"))  # exploration and minibatch draws
+        env = self.make_env(seed=self.segment_seed(segment, "env"))
+        egreedy = exploration[-1]
+        egreedy.eps.fill_(self.epsilon(self.step))
+        collector = Collector(env, exploration, frames_per_batch=self.frames_per_batch,
+                              total_frames=batches * self.frames_per_batch, device=self.device,
+                              auto_register_policy_transforms=False)
+        t_last = time.perf_counter()
         try:
             for batch in collector:
                 collected_eps = float(egreedy.eps)  # what the exploration module used for this batch
                 egreedy.eps.fill_(self.epsilon(self.step + 1))  # for the batch the collector gathers next
                 batch = batch.reshape(-1)
-                frames_since += batch.numel()
-
-                if self.target == "qstar":
-                    # Regression data of the visited states: the one-hot columns x and C + y, theta_t, and
-                    # (1 - gamma) Q*_theta_iter(s, .); every minibatch of the batch gathered in one index op each.
-                    x_cell, y_cell = batch.get("x_cell"), batch.get("y_cell")
-                    cells = torch.stack([x_cell, C + y_cell], -1)  # (F, 2)
-                    theta = batch.get("observation_aug")[:, 2 * C:]  # (F, 2): theta_t as the network reads it
-                    targets = q_target_table[grid_index(batch.get("theta"), self.train_grid_step), x_cell * C + y_cell]
-                    U, B = self.updates_per_batch, self.minibatch_size
-                    idx = torch.randint(len(cells), (U * B,), device=self.device)
-                    mb_cells = cells.index_select(0, idx).view(U, B, 2)
-                    mb_theta = theta.index_select(0, idx).view(U, B, -1)
-                    mb_targets = targets.index_select(0, idx).view(U, B, -1)
-                    for u in range(U):
-                        losses.append(regression_step(mb_cells[u], mb_theta[u], mb_targets[u]))
-                else:
-                    transitions = batch.select("observation_aug", "action", ("next", "observation_aug"),
-                                               ("next", "reward"), ("next", "done"), ("next", "terminated"))
-                    # The network predicts (1 - gamma) Q: scale the rewards the TD target is built from.
-                    transitions.set(("next", "reward"), transitions.get(("next", "reward")) * self.target_scale)
-                    replay.extend(transitions)
-                    for _ in range(self.updates_per_batch):
-                        loss = self.loss_module(replay.sample())["loss"]
-                        self.optimizer.zero_grad(set_to_none=True)
-                        loss.backward()
-                        adam([p.grad for p in params])
-                        self.target_updater.step()
-                        losses.append(loss.detach())
-
+                losses = update(batch)
                 # a diverged network would be evaluated as if it were a policy: stop, and say how to avoid it
-                last = losses[-1] if losses else None
-                if last is not None and not torch.isfinite(last):
+                last = losses[-1]
+                if not torch.isfinite(last):
                     raise FloatingPointError(
                         f"AdaptDQN training diverged: the loss is {float(last)} at batch {self.step + 1} of "
                         f"{self.num_batches} (env step {(self.step + 1) * self.frames_per_batch}); lower algo.train.lr "
                         f"(now {self.lr:g}) or algo.train.target_scale")
+                trained_lr = self.optimizer.param_groups[0]["lr"]
                 self.lr_scheduler.step()
                 self.step += 1
                 if self.progress is not None:
@@ -413,13 +437,61 @@ class AdaptDQNTrainer:
                     self.log({
                         "train/loss": float(torch.stack(losses).mean()),
                         "train/epsilon": collected_eps,  # of the batch just trained on
-                        "train/lr": self.optimizer.param_groups[0]["lr"],
-                        "train/env_steps_per_s": frames_since / max(now - t_last, 1e-9),
+                        "train/lr": trained_lr,  # the rate its Adam steps used
+                        "train/env_steps_per_s": batch.numel() / max(now - t_last, 1e-9),
                         "train/frames": float(self.step * self.frames_per_batch),
                     }, self.step)
-                    t_last, frames_since, losses = now, 0, []
+                t_last = time.perf_counter()
         finally:
             collector.shutdown()
+
+    def _regression_update(self) -> Callable[[Any], list[torch.Tensor]]:
+        """Paper mode: regress the 5 outputs on (1 - gamma) Q*_theta_iter of the batch's visited states."""
+        C = self.spec.num_cells
+        q_star = grid_q_star(self.train_grid_step, self.spec, self.cache_dir)
+        q_target_table = (self.target_scale * q_star).to(device=self.device, dtype=torch.float32)  # (K, S, A)
+        regression_step = RegressionStep(self.q_network, self.optimizer)
+
+        def update(batch) -> list[torch.Tensor]:
+            # The one-hot columns x and C + y, theta_t, and the targets; every minibatch of the batch
+            # gathered in one index op per tensor.
+            x_cell, y_cell = batch.get("x_cell"), batch.get("y_cell")
+            cells = torch.stack([x_cell, C + y_cell], -1)  # (F, 2)
+            theta = batch.get("observation_aug")[:, 2 * C:]  # (F, 2): theta_t as the network reads it
+            targets = q_target_table[grid_index(batch.get("theta"), self.train_grid_step), x_cell * C + y_cell]
+            U, B = self.updates_per_batch, self.minibatch_size
+            idx = torch.randint(len(cells), (U * B,), device=self.device)
+            mb_cells = cells.index_select(0, idx).view(U, B, 2)
+            mb_theta = theta.index_select(0, idx).view(U, B, -1)
+            mb_targets = targets.index_select(0, idx).view(U, B, -1)
+            return [regression_step(mb_cells[u], mb_theta[u], mb_targets[u]) for u in range(U)]
+
+        return update
+
+    def _td_update(self) -> Callable[[Any], list[torch.Tensor]]:
+        """``td`` mode: DQNLoss on minibatches of a replay buffer of recent transitions."""
+        params = list(self.q_network.parameters())
+        adam = FusedAdamStep(self.optimizer)
+        replay = TensorDictReplayBuffer(storage=LazyTensorStorage(self.replay_size, device=self.device),
+                                        batch_size=self.minibatch_size)
+
+        def update(batch) -> list[torch.Tensor]:
+            transitions = batch.select("observation_aug", "action", ("next", "observation_aug"),
+                                       ("next", "reward"), ("next", "done"), ("next", "terminated"))
+            # The network predicts (1 - gamma) Q: scale the rewards the TD target is built from.
+            transitions.set(("next", "reward"), transitions.get(("next", "reward")) * self.target_scale)
+            replay.extend(transitions)
+            losses = []
+            for _ in range(self.updates_per_batch):
+                loss = self.loss_module(replay.sample())["loss"]
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                adam([p.grad for p in params])
+                self.target_updater.step()
+                losses.append(loss.detach())
+            return losses
+
+        return update
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
@@ -453,13 +525,19 @@ class AdaptDQNTrainer:
         check_architecture(ckpt["architecture"], architecture(self.spec))
         if "game" in ckpt:
             check_game(ckpt["game"], self.spec)
-        saved_target = ckpt.get("config", {}).get("target")
-        if saved_target != self.target:
-            raise ValueError(f"checkpoint was trained with target={saved_target!r}; "
-                             f"this trainer has target={self.target!r}")
+        saved, ours = ckpt.get("config", {}), self.config()
+        differ = [f"{'seed' if k == 'seed' else 'algo.train.' + k}: {saved.get(k)!r} in the checkpoint, "
+                  f"{ours[k]!r} here"
+                  for k in ours if saved.get(k) != ours[k]]
+        if differ:
+            raise ValueError(f"checkpoint {path} was trained with another config ({'; '.join(differ)}): a resumed run "
+                             "must keep the budget and schedules it started with (or start a new run)")
         self.q_network.load_state_dict(ckpt["q_network"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.lr_scheduler.load_state_dict(ckpt["lr_scheduler"])
         if self.target == "td":
             self.loss_module.load_state_dict(ckpt["loss_module"])
+            if 0 < int(ckpt["step"]) < self.num_batches:
+                log.warning("td mode: the replay buffer is not checkpointed; the resumed run refills it, so its "
+                            "network will differ from an uninterrupted run's")
         self.step = int(ckpt["step"])
