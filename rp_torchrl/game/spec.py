@@ -22,9 +22,22 @@ ACTION_DELTAS: tuple[tuple[int, int], ...] = ((-1, 0), (0, -1), (1, 0), (0, 1), 
 THETA_LOW, THETA_HIGH = -1.0, 1.0
 
 
+MAX_SIZE = 10  # the joint MDP has size^4 states; its tables grow with them
+MAX_HORIZON = 100_000
+
+
 def _require(ok: bool, name: str, allowed: str, value: Any) -> None:
     if not ok:
         raise ValueError(f"{name} must be {allowed}; got {value!r}")
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    """A real number (not a bool, not a string): the range checks below can compare it."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 @dataclass(frozen=True)
@@ -52,23 +65,32 @@ class GameSpec:
     horizon: int = 500
 
     def __post_init__(self) -> None:
-        # Hydra hands lists; keep the dataclass hashable.
-        object.__setattr__(self, "fruit_cells", tuple(int(c) for c in self.fruit_cells))
-        _require(isinstance(self.size, int) and self.size >= 2, "env.size", "an integer >= 2", self.size)
+        _require(_is_int(self.size) and 2 <= self.size <= MAX_SIZE, "env.size", f"an integer in 2..{MAX_SIZE}",
+                 self.size)
         n_cells = self.size * self.size
         cells = f"a cell index in 0..{n_cells - 1}"
-        _require(len(self.fruit_cells) == 2, "env.fruit_cells", "two cell indices", self.fruit_cells)
+        fruits = self.fruit_cells  # Hydra hands a ListConfig
+        fruits = list(fruits) if hasattr(fruits, "__iter__") and not isinstance(fruits, str) else fruits
+        _require(isinstance(fruits, list) and len(fruits) == 2 and all(_is_int(c) for c in fruits),
+                 "env.fruit_cells", f"two cell indices in 0..{n_cells - 1}", fruits)
+        # Hydra hands lists; keep the dataclass hashable.
+        object.__setattr__(self, "fruit_cells", tuple(int(c) for c in fruits))
         for k, c in enumerate(self.fruit_cells):
             _require(0 <= c < n_cells, f"env.fruit_cells[{k}]", cells, c)
         _require(self.fruit_cells[0] != self.fruit_cells[1], "env.fruit_cells", "two distinct cells", self.fruit_cells)
         _require(isinstance(self.start_x, int) and 0 <= self.start_x < n_cells, "env.start_x", cells, self.start_x)
         _require(isinstance(self.start_y, int) and 0 <= self.start_y < n_cells, "env.start_y", cells, self.start_y)
-        _require(0.0 <= self.move_success <= 1.0, "env.move_success", "in [0, 1]", self.move_success)
-        _require(math.isfinite(self.collision_cost), "env.collision_cost", "a finite number", self.collision_cost)
-        _require(math.isfinite(self.proximity_cost), "env.proximity_cost", "a finite number", self.proximity_cost)
-        _require(0.0 <= self.gamma < 1.0, "env.gamma", "in [0, 1)", self.gamma)
-        _require(self.tau > 0.0 and math.isfinite(self.tau), "env.tau", "a finite number > 0", self.tau)
-        _require(isinstance(self.horizon, int) and self.horizon >= 1, "env.horizon", "an integer >= 1", self.horizon)
+        _require(_is_number(self.move_success) and 0.0 <= self.move_success <= 1.0, "env.move_success", "in [0, 1]",
+                 self.move_success)
+        for name in ("collision_cost", "proximity_cost"):
+            value = getattr(self, name)
+            _require(_is_number(value) and math.isfinite(value), f"env.{name}", "a finite number", value)
+        _require(isinstance(self.partner_reward, bool), "env.partner_reward", "true or false", self.partner_reward)
+        _require(_is_number(self.gamma) and 0.0 <= self.gamma < 1.0, "env.gamma", "in [0, 1)", self.gamma)
+        _require(_is_number(self.tau) and self.tau > 0.0 and math.isfinite(self.tau), "env.tau", "a finite number > 0",
+                 self.tau)
+        _require(_is_int(self.horizon) and 1 <= self.horizon <= MAX_HORIZON, "env.horizon",
+                 f"an integer in 1..{MAX_HORIZON}", self.horizon)
 
     @property
     def num_cells(self) -> int:
@@ -85,6 +107,22 @@ class GameSpec:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def theta_tensor(value: Any, name: str) -> torch.Tensor:
+    """``value`` (a list, a config list, a tensor) as a float64 tensor; anything else is refused naming ``name``."""
+    try:
+        return torch.as_tensor(value if isinstance(value, torch.Tensor) else _plain(value), dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"{name} must be numbers in [-1, 1], a pair per type (e.g. [0.5, -1.0]); "
+                         f"got {value!r}") from None
+
+
+def _plain(value: Any) -> Any:
+    """Nested sequences (Hydra's ListConfig included) as plain lists; strings stay strings (and are refused)."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+        return value
+    return [_plain(v) for v in value]
 
 
 def check_theta(theta: torch.Tensor, name: str = "theta") -> torch.Tensor:
@@ -109,11 +147,10 @@ def grid_points_per_side(step: float, name: str = "eps") -> int:
 
     The grid must contain both ends -1 and 1, so ``2 / step`` has to be an integer.
     """
-    _require(isinstance(step, (int, float)) and math.isfinite(step), name, "a number in (0, 2]", step)
-    _require(0.0 < step <= 2.0, name, "in (0, 2] (the grid spacing of Theta = [-1, 1]^2)", step)
+    allowed = "a number in (0, 2] that divides 2, so that the grid reaches both -1 and 1 (e.g. 1, 0.5, 0.25, 0.1)"
+    _require(_is_number(step) and math.isfinite(step) and 0.0 < step <= 2.0, name, allowed, step)
     n = 2.0 / step
-    if abs(n - round(n)) > 1e-9:
-        raise ValueError(f"{name} must divide 2 so that the grid reaches both -1 and 1 (e.g. 1, 0.5, 0.25, 0.1); got {step!r}")
+    _require(abs(n - round(n)) <= 1e-9, name, allowed, step)
     return int(round(n)) + 1
 
 

@@ -22,7 +22,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from ..game.spec import NUM_ACTIONS, GameSpec, check_theta
+from ..game.spec import NUM_ACTIONS, GameSpec, check_theta, theta_tensor
 from ..game.streams import stream_generators
 from ..game.theta_samplers import UniformTheta
 from .run import given_episodes, inference_pass
@@ -33,7 +33,8 @@ UPDATE_MODES = ("episode", "step")
 def check_trajectories(x_cells: torch.Tensor, x_actions: torch.Tensor | None, num_cells: int) -> None:
     """Refuse trajectories of mismatched shapes or with cells / actions out of range."""
     if x_actions is not None and x_cells.shape != x_actions.shape:
-        raise ValueError(f"x_cells and x_actions must have the same shape; got {tuple(x_cells.shape)} and {tuple(x_actions.shape)}")
+        raise ValueError(f"x_cells and x_actions must have the same shape; got {tuple(x_cells.shape)} and "
+                         f"{tuple(x_actions.shape)}")
     if x_cells.dtype.is_floating_point or (x_actions is not None and x_actions.dtype.is_floating_point):
         raise ValueError("x_cells and x_actions must be integer tensors")
     if x_cells.numel():
@@ -143,7 +144,8 @@ class TypeInference(nn.Module):
         return state, torch.stack(thetas, 1), posterior
 
     @torch.no_grad()
-    def infer(self, x_cells: torch.Tensor, x_actions: torch.Tensor, true_theta: torch.Tensor | None = None) -> torch.Tensor:
+    def infer(self, x_cells: torch.Tensor, x_actions: torch.Tensor,
+              true_theta: torch.Tensor | None = None) -> torch.Tensor:
         """Standalone path: estimates before each of E episodes and after the last, (N, E + 1, 2).
 
         ``x_cells`` and ``x_actions`` are (N, E, T): x's cell at each step and the action it took.
@@ -182,7 +184,11 @@ class FixedInference(TypeInference):
 
     def __init__(self, spec: GameSpec | None = None, theta=(0.0, 0.0)):
         super().__init__(spec)
-        self.register_buffer("theta", check_theta(torch.as_tensor(theta, dtype=torch.float64), "inference.theta").reshape(2))
+        theta = check_theta(theta_tensor(theta, "inference.theta"), "inference.theta")
+        if theta.shape != (2,):
+            raise ValueError(f"inference.theta must be one type, a pair [theta_1, theta_2]; "
+                             f"got shape {tuple(theta.shape)}")
+        self.register_buffer("theta", theta)
 
     def init_state(self, batch_size, device=None):
         return TensorDict(batch_size=[batch_size], device=device)
@@ -191,7 +197,8 @@ class FixedInference(TypeInference):
         return state
 
     def estimate(self, state):
-        return self.theta.to(state.device if state.device is not None else self.theta.device).expand(state.batch_size[0], 2).clone()
+        return (self.theta.to(state.device if state.device is not None else self.theta.device)
+                .expand(state.batch_size[0], 2).clone())
 
 
 class RandomInference(TypeInference):
@@ -206,7 +213,9 @@ class RandomInference(TypeInference):
     def __init__(self, spec: GameSpec | None = None, sampler=None, seed: int = 0):
         super().__init__(spec)
         self.sampler = sampler if sampler is not None else UniformTheta()
-        self.seed = int(seed)
+        if not isinstance(seed, int) or isinstance(seed, bool):
+            raise ValueError(f"inference.seed must be an integer (the run's seed by default); got {seed!r}")
+        self.seed = seed
         self.generator = torch.Generator().manual_seed(self.seed)
 
     def init_state(self, batch_size, device=None):

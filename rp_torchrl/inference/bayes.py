@@ -27,7 +27,7 @@ from tensordict import TensorDict
 
 from ..game.soft_bellman import soft_bellman_policy
 from ..game.solvers import first_argmin
-from ..game.spec import NUM_ACTIONS, GameSpec, check_theta, theta_grid
+from ..game.spec import NUM_ACTIONS, GameSpec, check_theta, theta_grid, theta_tensor
 from .base import UPDATE_MODES, TypeInference, check_trajectories
 
 EMIT_MODES = ("mean", "map")
@@ -38,9 +38,10 @@ MAP_TIE_TOL = 1e-9
 
 def check_grid_points(points, name: str = "inference.grid_points") -> torch.Tensor:
     """Validate explicit grid points: shape (K, 2), K >= 1, finite, every point inside Theta."""
-    points = torch.as_tensor(points, dtype=torch.float64)
+    points = theta_tensor(points, name)
     if points.ndim != 2 or points.shape[0] < 1 or points.shape[1] != 2:
-        raise ValueError(f"{name} must have shape (K, 2) with K >= 1 (one type per row); got shape {tuple(points.shape)}")
+        raise ValueError(f"{name} must have shape (K, 2) with K >= 1 (one type per row); "
+                         f"got shape {tuple(points.shape)}")
     return check_theta(points, name)
 
 
@@ -120,7 +121,8 @@ class BayesInference(TypeInference):
         """A whole episode per row (N, T): count its (cell, action) pairs; "step" mode applies them now."""
         check_trajectories(x_cells, x_actions, self.spec.num_cells)
         if x_cells.ndim != 2 or x_cells.shape[0] != state.batch_size[0]:
-            raise ValueError(f"x_cells must have shape (N, T) with N = {state.batch_size[0]}; got {tuple(x_cells.shape)}")
+            raise ValueError(f"x_cells must have shape (N, T) with N = {state.batch_size[0]}; "
+                             f"got {tuple(x_cells.shape)}")
         counts = state["counts"]
         pair = self._pair_index(x_cells, x_actions).to(counts.device)
         counts.scatter_add_(1, pair, torch.ones(pair.shape, dtype=counts.dtype, device=counts.device))
