@@ -286,3 +286,33 @@ def test_g_table_on_torch_threads_equals_the_one_thread_table():
     one = value_table(pool, thetas, spec, "G", threads=1)
     two = value_table(pool, thetas, spec, "G", threads=2)
     assert torch.equal(one, two)
+
+
+def test_every_table_build_shows_a_progress_bar_when_the_app_asks(tmp_path):
+    """With the app's bar factory installed, a build that got no progress callback shows one bar per table,
+    named after its cache entry, that reaches its total and is closed."""
+    bars = []
+
+    class Bar:
+        def __init__(self, desc, total):
+            self.desc, self.total, self.n, self.closed = desc, total, 0, False
+            bars.append(self)
+
+        def update(self, n):
+            self.n += n
+
+        def close(self):
+            self.closed = True
+
+    grid = theta_grid(1.0)
+    tables.show_progress_bars(Bar)
+    try:
+        policies = best_responses(grid, GameSpec(), cache_dir=tmp_path).policy
+        value_table(policies, grid, GameSpec(), "G", cache_dir=tmp_path)
+        best_responses(grid, GameSpec())  # no cache entry to name it: still a bar
+    finally:
+        tables.show_progress_bars(None)
+    assert [b.desc for b in bars] == ["computing best_responses", "computing G_table", "computing a table"]
+    assert all(b.n == b.total and b.closed for b in bars)
+    value_table(policies, grid, GameSpec(), "G")  # no factory: no bar
+    assert len(bars) == 3

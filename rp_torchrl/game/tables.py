@@ -177,9 +177,33 @@ def _types(thetas: torch.Tensor) -> torch.Tensor:
     return check_theta(thetas).to(torch.float64).reshape(-1, 2).cpu()
 
 
+# Progress bars for the builds that were given no ``progress`` callback: a factory (description, total)
+# -> a bar with ``update(n)`` and ``close()``, installed by the app (rp_torchrl.run: tqdm's) with
+# :func:`show_progress_bars`; None (the default) shows nothing.
+_bar_factory: Callable[[str, int], object] | None = None
+_building: list[str] = []  # the entries being computed, innermost last (:func:`cached`)
+_bars: dict[tuple[str, int], list] = {}  # (description, total) -> [bar, done so far]
+
+
+def show_progress_bars(factory: Callable[[str, int], object] | None) -> None:
+    """Show a bar for every table build from now on (``factory(description, total)``); None: no bars."""
+    global _bar_factory
+    _bar_factory = factory
+
+
 def _report(progress: Progress | None, done: int, total: int) -> None:
     if progress is not None:
         progress(done, total)
+    elif _bar_factory is not None:
+        desc = f"computing {_building[-1]}" if _building else "computing a table"
+        bar = _bars.get((desc, total))
+        if bar is None:
+            bar = _bars[(desc, total)] = [_bar_factory(desc, total), 0]
+        bar[0].update(done - bar[1])
+        bar[1] = done
+        if done >= total:
+            bar[0].close()
+            del _bars[(desc, total)]
 
 
 def parallel_map(fn: Callable, items, threads: int | None = None, progress: Progress | None = None) -> list:
@@ -505,7 +529,11 @@ def cached(name: str, key: tuple, compute: Callable[[], object], cache_dir: str 
             if ok:
                 return value
         log.info("computing %s (cached in %s)", name, path.parent)
-        value = compute()
+        _building.append(name)
+        try:
+            value = compute()
+        finally:
+            _building.pop()
         entry = {"format": CACHE_FORMAT, "name": name, "key": digest, "sha256": checksum(value), "value": value}
         atomic_write(path, lambda f: torch.save(entry, f))
         return value
