@@ -42,7 +42,8 @@ def main():
     print(f"{'B':>6} {'bare rollout':>14} {'pipeline rollout':>18} {'pipeline loop':>15}")
     for B in args.batch:
         bare = GatheringEnv(spec, batch_size=B, seed=0, device=args.device)
-        full = TransformedEnv(GatheringEnv(spec, batch_size=B, seed=0, device=args.device), ThetaTransform(MCEIRLInference(spec)))
+        full = TransformedEnv(GatheringEnv(spec, batch_size=B, seed=0, device=args.device),
+                              ThetaTransform(MCEIRLInference(spec)))
 
         def bare_rollout(frames):
             bare.rollout(max(1, frames // B), break_when_any_done=False)

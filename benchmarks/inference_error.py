@@ -78,9 +78,11 @@ def main(argv=None) -> None:
     types = theta_grid(args.step, name="--step")
     theta = types.repeat_interleave(args.runs, 0)  # row = type * runs + run
     modules = {"MCE-IRL": MCEIRLInference(spec, eta=args.eta),
-               "Bayes (mean, episode)": BayesInference(spec, grid_step=args.bayes_step, update_every="episode", emit="mean")}
+               "Bayes (mean, episode)": BayesInference(spec, grid_step=args.bayes_step, update_every="episode",
+                                                       emit="mean")}
     print(f"{len(types)} types x {args.runs} runs = {len(theta)} partners, {args.episodes} episodes, "
-          f"torch {torch.__version__}, {args.threads} thread(s), {platform.processor() or platform.machine()}", flush=True)
+          f"torch {torch.__version__}, {args.threads} thread(s), {platform.processor() or platform.machine()}",
+          flush=True)
 
     start = time.perf_counter()
 

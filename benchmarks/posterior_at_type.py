@@ -29,7 +29,8 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=10)
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--cache", default=str(default_cache_dir()), help="cache of the regret table (RP_TORCHRL_CACHE)")
+    parser.add_argument("--cache", default=str(default_cache_dir()),
+                        help="cache of the regret table (RP_TORCHRL_CACHE)")
     parser.add_argument("--show", type=int, nargs="*", default=[1, 10, 100, 1000])
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -92,8 +93,8 @@ def report(e, theta_mce, posterior, grid, pool, regret, risk, k_true) -> None:
     for name, j in (("AdaptPool_0.25 + MCE-IRL", int(pool_pick[0])), ("adaptpool_risk", int(risk_pick[0]))):
         print(f"run 0, {name} plays pi* of {tuple(pool[j].tolist())}: expected steps of y on fruit 1, fruit 2 at the "
               f"true type: {steps_on_fruits(risk.tables[j], grid[k_true], risk.spec)}")
-    print(f"mass on the true grid point: mean {float(posterior[:, k_true].mean()):.4f}, min {float(posterior[:, k_true].min()):.4f}; "
-          f"0.99-credible set size: {size.tolist()}")
+    print(f"mass on the true grid point: mean {float(posterior[:, k_true].mean()):.4f}, "
+          f"min {float(posterior[:, k_true].min()):.4f}; 0.99-credible set size: {size.tolist()}")
     w = posterior[0]
     top = torch.sort(w, descending=True, stable=True)
     print("run 0, heaviest grid points: " + ", ".join(f"{tuple(round(v, 1) for v in grid[k].tolist())}: {float(m):.4f}"
@@ -104,7 +105,8 @@ def report(e, theta_mce, posterior, grid, pool, regret, risk, k_true) -> None:
           + " ".join(f"{float(g[1]):+.1f}:{float(m):.3f}" for g, m in zip(grid[row], w[row]) if m > 5e-4))
     print(f"run 0, G-regret of each candidate at the heaviest points (rows) — risk pick "
           f"{tuple(pool[risk_pick[0]].tolist())}: " + ", ".join(
-              f"{tuple(round(v, 1) for v in grid[k].tolist())}: {float(regret[k, risk_pick[0]]):.2f}" for k in top.indices[:6]))
+              f"{tuple(round(v, 1) for v in grid[k].tolist())}: {float(regret[k, risk_pick[0]]):.2f}"
+              for k in top.indices[:6]))
 
 
 if __name__ == "__main__":

@@ -176,7 +176,8 @@ def test_factored_model_equals_dense_model_on_a_small_grid():
     stochastic = torch.softmax(torch.randn(2, 81, 5, dtype=torch.float64), -1)
     for policy in (br_f.policy, stochastic):
         torch.testing.assert_close(discounted_return(fac, policy), discounted_return(dense, policy), rtol=0, atol=1e-9)
-        torch.testing.assert_close(episode_return(fac, policy, 40), episode_return(dense, policy, 40), rtol=0, atol=1e-9)
+        torch.testing.assert_close(episode_return(fac, policy, 40), episode_return(dense, policy, 40),
+                                   rtol=0, atol=1e-9)
 
 
 def test_j_equals_the_discounted_sum_and_g_the_undiscounted_one():
@@ -223,10 +224,12 @@ def test_theorem_1_gold_end_instance():
     d0 = torch.tensor([[1.0, 0.0]] * 2, dtype=torch.float64)
     mdp = DenseMDP(T, R, d0, gamma)
     half = torch.full((2, 2, 2), 0.5, dtype=torch.float64)
-    torch.testing.assert_close(discounted_return(mdp, half), torch.full((2,), r_max / (1 - gamma / 2), dtype=torch.float64))
+    torch.testing.assert_close(discounted_return(mdp, half),
+                               torch.full((2,), r_max / (1 - gamma / 2), dtype=torch.float64))
     br = best_response(mdp)
     assert br.policy[:, 0].tolist() == [0, 1]
-    torch.testing.assert_close(discounted_return(mdp, br.policy), torch.full((2,), r_max / (1 - gamma), dtype=torch.float64))
+    torch.testing.assert_close(discounted_return(mdp, br.policy),
+                               torch.full((2,), r_max / (1 - gamma), dtype=torch.float64))
     # the best response to one type is arbitrarily bad for the other: J = r_max (one step of gold)
     swapped = br.policy.flip(0)
     torch.testing.assert_close(discounted_return(mdp, swapped), torch.full((2,), r_max, dtype=torch.float64))

@@ -88,9 +88,10 @@ def test_sampler_draws_action_and_move_from_their_joint_law():
     """One step from the start cell: the empirical (a, x') law equals pi(a | x) P[a, x, x']."""
     policy = x_policy(types([0.6, 0.2]))
     n = 200_000
-    cells, actions = PartnerSampler(policy, SPEC).sample(torch.zeros(n, dtype=torch.long), torch.Generator().manual_seed(2), horizon=2)
-    joint = torch.zeros(5, C, dtype=torch.float64).index_put_((actions[:, 0], cells[:, 1]), torch.ones(n, dtype=torch.float64),
-                                                           accumulate=True) / n
+    cells, actions = PartnerSampler(policy, SPEC).sample(torch.zeros(n, dtype=torch.long),
+                                                         torch.Generator().manual_seed(2), horizon=2)
+    joint = torch.zeros(5, C, dtype=torch.float64).index_put_((actions[:, 0], cells[:, 1]),
+                                                              torch.ones(n, dtype=torch.float64), accumulate=True) / n
     exact = policy[0, SPEC.start_x][:, None] * single_agent_kernel(SPEC)[:, SPEC.start_x]
     assert within_standard_errors(joint.reshape(-1), exact.reshape(-1), n)
     assert (joint[exact == 0] == 0).all()
@@ -100,7 +101,8 @@ def test_sampler_matches_exact_marginals_and_policy():
     theta = types([0.6, 0.2])
     policy = x_policy(theta)[0]
     n = 20_000
-    cells, actions = sample_partner_episode(policy.expand(n, -1, -1), SPEC, torch.Generator().manual_seed(1), horizon=60)
+    cells, actions = sample_partner_episode(policy.expand(n, -1, -1), SPEC, torch.Generator().manual_seed(1),
+                                            horizon=60)
     assert cells.shape == actions.shape == (n, 60) and cells.dtype == actions.dtype == torch.long
     assert (cells[:, 0] == SPEC.start_x).all()
     exact = exact_marginals(policy, 60)
@@ -109,7 +111,8 @@ def test_sampler_matches_exact_marginals_and_policy():
         assert within_standard_errors(empirical, exact[t], n), t
     # actions given the cell follow the policy, in the cells visited often enough
     counts = torch.zeros(C, 5, dtype=torch.float64).index_put_((cells.reshape(-1), actions.reshape(-1)),
-                                                              torch.ones(cells.numel(), dtype=torch.float64), accumulate=True)
+                                                              torch.ones(cells.numel(), dtype=torch.float64),
+                                                              accumulate=True)
     visits = counts.sum(-1)
     for c in visits.nonzero()[:, 0].tolist():
         if visits[c] >= 2000:
@@ -123,7 +126,8 @@ def test_sampler_agrees_with_gathering_env():
     env = GatheringEnv(SPEC, batch_size=n, theta=theta[0], seed=3)
     td = env.rollout(steps, break_when_any_done=False)
     env_cells = td["x_cell"][:, -1]  # x's cell at step steps - 1
-    cells, _ = sample_partner_episode(x_policy(theta).expand(n, -1, -1), SPEC, torch.Generator().manual_seed(4), horizon=steps)
+    cells, _ = sample_partner_episode(x_policy(theta).expand(n, -1, -1), SPEC, torch.Generator().manual_seed(4),
+                                      horizon=steps)
     exact = exact_marginals(x_policy(theta)[0], steps)[-1]
     for sample in (env_cells, cells[:, -1]):
         assert within_standard_errors(torch.bincount(sample, minlength=C).double() / n, exact, n)
@@ -131,7 +135,8 @@ def test_sampler_agrees_with_gathering_env():
 
 def test_sampler_start_cells_and_bad_input():
     policy = x_policy(types([0.0, 0.0])).expand(3, -1, -1)
-    cells, _ = sample_partner_episode(policy, SPEC, torch.Generator().manual_seed(0), start=torch.tensor([0, 12, 24]), horizon=2)
+    cells, _ = sample_partner_episode(policy, SPEC, torch.Generator().manual_seed(0), start=torch.tensor([0, 12, 24]),
+                                      horizon=2)
     assert cells[:, 0].tolist() == [0, 12, 24]
     with pytest.raises(ValueError, match="policy must have shape"):
         sample_partner_episode(policy[:, :10], SPEC)
@@ -378,7 +383,8 @@ def test_bayes_posterior_concentrates_on_identifiable_types():
     state = module.init_state(len(thetas))
     everyone = torch.ones(len(thetas), dtype=torch.bool)
     for e in range(10):
-        state = module.end_episode(module.observe_episode(module.start_episode(state, everyone), cells[:, e], actions[:, e]), everyone)
+        state = module.end_episode(module.observe_episode(module.start_episode(state, everyone), cells[:, e],
+                                                          actions[:, e]), everyone)
     post = module.posterior(state)
     assert post.shape == (len(thetas), 441)
     torch.testing.assert_close(post.sum(-1), torch.ones(len(thetas), dtype=torch.float64))
@@ -464,7 +470,8 @@ def test_transform_and_standalone_give_the_same_estimates(make):
         torch.testing.assert_close(post @ module.grid, standalone[:, -1], rtol=0, atol=1e-5)
 
 
-@pytest.mark.parametrize("make", [lambda: MCEIRLInference(SPEC), lambda: BayesInference(SPEC, update_every="step", emit="map")],
+@pytest.mark.parametrize("make", [lambda: MCEIRLInference(SPEC),
+                                  lambda: BayesInference(SPEC, update_every="step", emit="map")],
                          ids=["mce", "bayes-step-map"])
 def test_transform_specs_and_new_partners_restart_from_the_prior(make):
     """With a type sampler every reset brings a new partner: the estimate goes back to the prior."""

@@ -63,7 +63,8 @@ def test_pool_plays_its_nearest_best_response():
 @pytest.fixture(scope="module")
 def small_choice(tmp_path_factory):
     cache = tmp_path_factory.mktemp("cache")
-    return {c: fixed_candidate(c, SPEC, candidate_step=0.5, type_step=0.5, cache_dir=cache) for c in ("minimax", "mean")}
+    return {c: fixed_candidate(c, SPEC, candidate_step=0.5, type_step=0.5, cache_dir=cache)
+            for c in ("minimax", "mean")}
 
 
 @pytest.fixture(scope="module")

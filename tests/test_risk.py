@@ -199,7 +199,8 @@ def test_missing_posterior_is_refused(risk):
 
 def test_grid_mismatch_is_refused_at_construction(risk, cache):
     with pytest.raises(ValueError, match="9 points|25 points"):
-        RiskPoolPolicy.from_grids(GRID_STEP, eps=EPS, spec=SPEC, cache_dir=cache, inference=BayesInference(SPEC, grid_step=1.0))
+        RiskPoolPolicy.from_grids(GRID_STEP, eps=EPS, spec=SPEC, cache_dir=cache,
+                                  inference=BayesInference(SPEC, grid_step=1.0))
     with pytest.raises(ValueError, match="has 25 points but"):
         risk.check_inference(BayesInference(SPEC, grid_step=1.0))
     reordered = theta_grid(GRID_STEP).flip(0)  # same points, other order: the weights would be misread
@@ -209,7 +210,8 @@ def test_grid_mismatch_is_refused_at_construction(risk, cache):
         risk.check_inference(MCEIRLInference(SPEC))
     risk.check_inference(BayesInference(SPEC, grid_step=GRID_STEP))
     # with the inference module given, its grid is the table's
-    built = RiskPoolPolicy.from_grids(eps=EPS, spec=SPEC, cache_dir=cache, inference=BayesInference(SPEC, grid_step=GRID_STEP))
+    built = RiskPoolPolicy.from_grids(eps=EPS, spec=SPEC, cache_dir=cache,
+                                      inference=BayesInference(SPEC, grid_step=GRID_STEP))
     assert torch.equal(built.regret, risk.regret)
 
 

@@ -69,7 +69,8 @@ class ThetaTransform(Transform):
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         # step t: x was at tensordict's x_cell and took next_tensordict's x_action
-        self._state = self.inference.observe(self._state, self._t, tensordict.get("x_cell"), next_tensordict.get("x_action"))
+        self._state = self.inference.observe(self._state, self._t, tensordict.get("x_cell"),
+                                             next_tensordict.get("x_action"))
         self._t += 1
         done = next_tensordict.get("done").reshape(-1)
         if done.any():
@@ -88,7 +89,8 @@ class ThetaTransform(Transform):
         obs = observation_spec[self.observation_key]
         shape = obs.shape[:-1]
         observation_spec[self.out_key] = Bounded(-1.0, 1.0, shape=(*shape, 2), dtype=obs.dtype, device=obs.device)
-        observation_spec[self.augmented_key] = Unbounded(shape=(*shape, obs.shape[-1] + 2), dtype=obs.dtype, device=obs.device)
+        observation_spec[self.augmented_key] = Unbounded(shape=(*shape, obs.shape[-1] + 2), dtype=obs.dtype,
+                                                         device=obs.device)
         if self.inference.posterior_size is not None:
             observation_spec[self.posterior_key] = Bounded(0.0, 1.0, shape=(*shape, self.inference.posterior_size),
                                                            dtype=obs.dtype, device=obs.device)

@@ -1,6 +1,7 @@
 """The tabular model of the gathering game: pure, batched torch functions (float64)."""
 
-from .kernels import cell_features, joint_reward, manhattan_distances, partner_reward, single_agent_kernel, start_distribution
+from .kernels import (cell_features, joint_reward, manhattan_distances, partner_reward, single_agent_kernel,
+                      start_distribution)
 from .mdp import DenseMDP, FactoredMDP, TabularMDP, gathering_mdp
 from .soft_bellman import SoftBellmanSolution, expected_feature_counts, soft_bellman_policy, solve_soft_bellman
 from .solvers import (TIE_TOL, BestResponse, bellman_optimality_residual, best_response, discounted_return,
@@ -9,7 +10,8 @@ from .spec import ACTIONS, NUM_ACTIONS, GameSpec, check_theta, grid_points_per_s
 
 __all__ = [
     "ACTIONS", "NUM_ACTIONS", "GameSpec", "check_theta", "grid_points_per_side", "theta_grid",
-    "cell_features", "joint_reward", "manhattan_distances", "partner_reward", "single_agent_kernel", "start_distribution",
+    "cell_features", "joint_reward", "manhattan_distances", "partner_reward", "single_agent_kernel",
+    "start_distribution",
     "SoftBellmanSolution", "expected_feature_counts", "soft_bellman_policy", "solve_soft_bellman",
     "DenseMDP", "FactoredMDP", "TabularMDP", "gathering_mdp",
     "TIE_TOL", "BestResponse", "bellman_optimality_residual", "best_response", "discounted_return",

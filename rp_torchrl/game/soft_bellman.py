@@ -35,7 +35,8 @@ class SoftBellmanSolution(NamedTuple):
     v: torch.Tensor  # (..., C)
 
 
-def soft_bellman_residual(v: torch.Tensor, reward: torch.Tensor, P: torch.Tensor, gamma: float, tau: float) -> torch.Tensor:
+def soft_bellman_residual(v: torch.Tensor, reward: torch.Tensor, P: torch.Tensor, gamma: float,
+                          tau: float) -> torch.Tensor:
     """``max_c |V(c) - tau * logsumexp_a (R(c) + gamma * P[a, c, .] V) / tau|`` per batch element."""
     q = reward[..., :, None] + gamma * torch.einsum("acd,...d->...ca", P, v)
     return (v - tau * torch.logsumexp(q / tau, dim=-1)).abs().amax(-1)

@@ -35,7 +35,8 @@ def policy_probs(policy: torch.Tensor, num_actions: int, dtype=torch.float64) ->
         return torch.nn.functional.one_hot(policy.long(), num_actions).to(dtype)
     if policy.shape[-1] != num_actions:
         raise ValueError(f"a stochastic policy must have shape (..., S, {num_actions}); got {tuple(policy.shape)}")
-    if (policy < 0).any() or not torch.allclose(policy.sum(-1), torch.ones((), dtype=policy.dtype, device=policy.device), atol=1e-9):
+    if (policy < 0).any() or not torch.allclose(policy.sum(-1),
+                                                torch.ones((), dtype=policy.dtype, device=policy.device), atol=1e-9):
         raise ValueError("a stochastic policy must have non-negative rows that sum to 1")
     return policy.to(dtype)
 

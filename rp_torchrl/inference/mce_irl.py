@@ -77,7 +77,8 @@ class MCEIRLInference(TypeInference):
         # soft_v: x's soft value function for the current estimate (to first order), kept to
         # warm-start the next solve (the estimate moves little between episodes); NaN = not solved yet.
         soft_v = torch.full((batch_size, self.spec.num_cells), float("nan"), dtype=torch.float64, device=device)
-        return TensorDict(theta=theta, mu_hat=torch.zeros_like(theta), soft_v=soft_v, batch_size=[batch_size], device=device)
+        return TensorDict(theta=theta, mu_hat=torch.zeros_like(theta), soft_v=soft_v, batch_size=[batch_size],
+                          device=device)
 
     def start_episode(self, state: TensorDict, mask: torch.Tensor) -> TensorDict:
         state["mu_hat"][mask] = 0.0
@@ -99,7 +100,8 @@ class MCEIRLInference(TypeInference):
         """One whole episode per row (N, T) at once: ``mu_hat += sum_t gamma^(t-1) phi(x_t)``."""
         check_trajectories(x_cells, x_actions, self.spec.num_cells)
         if x_cells.ndim != 2 or x_cells.shape[0] != state.batch_size[0]:
-            raise ValueError(f"x_cells must have shape (N, T) with N = {state.batch_size[0]}; got {tuple(x_cells.shape)}")
+            raise ValueError(f"x_cells must have shape (N, T) with N = {state.batch_size[0]}; "
+                             f"got {tuple(x_cells.shape)}")
         self._check_horizon(x_cells)
         state["mu_hat"] += discounted_feature_counts(x_cells, self.features, self.spec.gamma).to(state["mu_hat"])
         return state
@@ -115,7 +117,8 @@ class MCEIRLInference(TypeInference):
         super()._check_chunk(state, x_cells, x_actions)
         self._check_horizon(x_cells)
 
-    def expected_counts(self, theta: torch.Tensor, soft_v: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def expected_counts(self, theta: torch.Tensor,
+                        soft_v: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``mu(theta)``: exact expected discounted feature counts of x's soft-Bellman policy, (N, 2),
         and that policy's soft values (N, C). ``soft_v`` warm-starts the solve."""
         mu, soft_v, _ = self._solve(theta, soft_v)
