@@ -1,9 +1,9 @@
 """Regret of agent y's policies against partners beyond the inference's model (docs/partners.md).
 
 For each partner population (x's true policy tables: rp_torchrl.game.partners) and each agent (a
-policy with its inference module), the exact protocol scored per segment
-(:func:`rp_torchrl.evaluation.returns.segment_protocol`: for a stationary partner it is
-``run_protocol``'s exact mode), the regret measured against the best response to x's *true* table.
+policy with its inference module), the exact protocol (:func:`rp_torchrl.evaluation.run_protocol`, every
+episode scored; a switching partner per segment), the regret measured against the best response to x's
+*true* table.
 Printed (and written as JSON): the worst case over the test types and the mean of the run-mean regret
 at the chosen episodes.
 
@@ -23,7 +23,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from rp_torchrl.evaluation.returns import segment_protocol  # noqa: E402
+from rp_torchrl.evaluation import EvalConfig, run_protocol  # noqa: E402
 from rp_torchrl.game import GameSpec  # noqa: E402
 from rp_torchrl.game.partners import (EpsilonOptimalPartner, OffGridPartner, SoftBellmanPartner,  # noqa: E402
                                       SwitchingPartner)
@@ -100,8 +100,9 @@ def main() -> None:
     for label, partner in populations(args.switch_episode).items():
         results[label] = {}
         for name, (policy, make_inference) in table.items():
-            res = segment_protocol(policy, make_inference(), spec, partner=partner, type_step=args.type_step,
-                                   runs=args.runs, episodes=args.episodes, seed=args.seed, cache_dir=cache_dir)
+            protocol = EvalConfig(type_step=args.type_step, runs=args.runs, episodes=args.episodes)
+            res = run_protocol(policy, make_inference(), spec, protocol, seed=args.seed, cache_dir=cache_dir,
+                               partner=partner)
             results[label][name] = regret_figures(res.regret, args.report)
             print(f"{label:>16} | {name:<45} | " + " | ".join(
                 f"ep {e}: {v['worst']:7.2f} / {v['mean']:6.2f}" for e, v in results[label][name].items()), flush=True)

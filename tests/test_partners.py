@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from tensordict import TensorDict
 from hydra import compose, initialize_config_dir
 from hydra.errors import InstantiationException
 from hydra.utils import instantiate
@@ -18,11 +19,11 @@ from scipy.stats import chi2
 from rp_torchrl.envs import GatheringEnv
 from rp_torchrl.evaluation import EvalConfig, run_protocol
 from rp_torchrl.evaluation.results import merge_shards
-from rp_torchrl.evaluation.returns import segment_protocol
-from rp_torchrl.game import GameSpec, soft_bellman_policy, theta_grid
+from rp_torchrl.game import GameSpec, episode_return, soft_bellman_policy, theta_grid
 from rp_torchrl.game.partners import (EpsilonOptimalPartner, OffGridPartner, ReplayPartner,
                                       SoftBellmanPartner, SwitchingPartner, empirical_policy, load_replay,
-                                      optimal_single_agent_policy, partner_optimal_values, save_replay)
+                                      optimal_single_agent_policy, partner_optimal_values, population_mdps,
+                                      save_replay)
 from rp_torchrl.game.sampling import PartnerSampler
 from rp_torchrl.game.tables import optimal_values
 from rp_torchrl.inference import BayesInference, FixedInference, MCEIRLInference, inference_pass
@@ -229,24 +230,35 @@ def test_switching_partners_are_scored_per_segment():
     partner = SwitchingPartner(switch_episode=3, seed=2)
     population = _population(partner, runs=2, episodes=5)
     module = BayesTauInference(SPEC, grid_step=1.0, taus=[1.0], hazard=0.2)
-    res = segment_protocol(PoolPolicy.from_grid(1.0, SPEC), module, SPEC, partner=partner, type_step=1.0, runs=2,
-                           episodes=5)
+    pool = PoolPolicy.from_grid(1.0, SPEC)
+    res = run_protocol(pool, module, SPEC, EvalConfig(type_step=1.0, runs=2, episodes=5), partner=partner)
     optimum = partner_optimal_values(population, SPEC)
     bank = population.bank_index(0, 5, 2).view(9, 2, 5)
     torch.testing.assert_close(res.optimal, optimum[bank])
     torch.testing.assert_close(res.truth, population.thetas[bank])
     assert (bank[..., :2] != bank[..., 2:3]).all() and (bank[..., 2:] == bank[..., 2:3]).all()  # one switch, at 3
-    with pytest.raises(ValueError, match="partner=switching changes type within a run"):
-        run_protocol(PoolPolicy.from_grid(1.0, SPEC), FixedInference(SPEC), SPEC, EvalConfig(**TINY), partner=partner)
+    torch.testing.assert_close(res.regret, optimum[bank] - res.totals)
+    torch.testing.assert_close(res.inference_error, (res.thetas - population.thetas[bank]).norm(dim=-1))
 
 
-def test_segment_protocol_is_the_exact_protocol_for_a_stationary_partner():
-    policy, partner = PoolPolicy.from_grid(0.5, SPEC), SoftBellmanPartner(tau=0.3)
-    a = run_protocol(policy, BayesInference(SPEC, grid_step=0.5), SPEC, EvalConfig(**TINY), seed=3, partner=partner)
-    b = segment_protocol(policy, BayesInference(SPEC, grid_step=0.5), SPEC, partner=partner, seed=3, **TINY)
-    assert torch.equal(a.thetas, b.thetas)
-    torch.testing.assert_close(a.totals, b.totals, rtol=0, atol=1e-9)
-    torch.testing.assert_close(a.regret, b.regret, rtol=0, atol=1e-9)
+def test_a_switching_partner_is_scored_at_the_table_x_plays_in_each_episode(tmp_path):
+    """Every total is G of the table y played, at the MDP of x's table in that episode: checked against
+    the exact solver row by row (a constant estimate, so y's table is the same in every episode); the
+    per-episode optimum and truth survive results.npz."""
+    partner = SwitchingPartner(switch_episode=2, seed=4)
+    population = _population(partner, runs=2, episodes=4)
+    pool = PoolPolicy.from_grid(1.0, SPEC)
+    res = run_protocol(pool, FixedInference(SPEC, theta=(0.5, -0.5)), SPEC,
+                       EvalConfig(type_step=1.0, runs=2, episodes=4), partner=partner)
+    table = pool.episode_tables(TensorDict(theta_t=torch.tensor([[0.5, -0.5]]), batch_size=[1]))  # (1, S)
+    bank = population.bank_index(0, 4, 2).view(9, 2, 4)
+    mdps = population_mdps(population, SPEC)
+    expected = episode_return(mdps.select(bank.reshape(-1)), table.expand(bank.numel(), -1), SPEC.horizon)
+    torch.testing.assert_close(res.totals, expected.view(9, 2, 4).to(res.totals.dtype), rtol=0, atol=1e-9)
+    res.save(tmp_path)
+    saved = type(res).load(tmp_path)
+    torch.testing.assert_close(saved.truth, res.truth, rtol=0, atol=1e-6)
+    assert torch.equal(saved.optimal, res.optimal)
 
 
 def test_geometric_switch_times_have_the_hazard_s_law():
@@ -418,7 +430,6 @@ def _compose(*overrides):
      "partner.hazard must be a number in (0, 1)"),
     (["partner=replay", "partner.path=/no/such/file.jsonl"], "partner.path must be an existing replay file"),
     (["partner=replay"], "partner.path holds 4 test types but the protocol's grid has 25"),
-    (["partner=switching"], "partner=switching changes type within a run"),
     (["inference=bayes_tau", "inference.taus=[-1]"], "inference.taus must be null or a non-empty list"),
     (["inference=bayes_tau", "inference.hazard=1"], "inference.hazard must be a number in [0, 1)"),
     (["inference=bayes_tau", "inference.tau_count=0"], "inference.tau_count must be an integer >= 1"),

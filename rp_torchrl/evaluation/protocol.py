@@ -28,8 +28,8 @@ from torchrl.envs import TransformedEnv
 from ..envs.gathering import GatheringEnv
 from ..envs.transforms import ThetaTransform
 from ..files import atomic_write
-from ..game.mdp import gathering_mdp
-from ..game.partners import PartnerModel, Population, SoftBellmanPartner, partner_optimal_values
+from ..game.partners import (PartnerModel, Population, SoftBellmanPartner, partner_optimal_values,
+                             population_mdps)
 from ..game.spec import GameSpec, grid_points_per_side, theta_grid
 from ..game.tables import cached, optimal_values, value_table
 from ..inference.base import TypeInference
@@ -229,13 +229,21 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
     N = K * R
     type_idx = torch.arange(K, device=device).repeat_interleave(R)  # row n = k * R + r
     partner_policy = population  # x's tables per partner and episode (bank (M, C, A) and schedule)
-    mdps = gathering_mdp(population.thetas, spec, population.policies).select(population.first)  # y's true MDPs
-    # G_k(pi*_k), (K,): the best response to x's true table (the model's: the cached table)
-    optimal_G = (optimal_values(grid, spec, "G", cache_dir=cache_dir).to(device)[type_keys] if population.is_model
-                 else partner_optimal_values(population, spec, cache_dir=cache_dir).to(device)[population.first])
+    if population.stationary:
+        mdps = population_mdps(population, spec).select(population.first)  # y's true MDPs, one per test type
+        mdp_rows = type_idx.expand(E, N).T  # (N, E) row of each partner's MDP in each episode
+        # G_k(pi*_k), (K,): the best response to x's true table (the model's: the cached table)
+        optimal_G = (optimal_values(grid, spec, "G", cache_dir=cache_dir).to(device)[type_keys] if population.is_model
+                     else partner_optimal_values(population, spec, cache_dir=cache_dir).to(device)[population.first])
+        truth = None
+    else:  # x's table changes within a run (partner=switching): scored per segment, at the table x plays
+        mdps = population_mdps(population, spec)  # one MDP per table of the bank
+        mdp_rows = population.bank_index(0, E, R).to(device)  # (N, E) x's table in each episode
+        optimal_G = partner_optimal_values(population, spec, cache_dir=cache_dir).to(device)[mdp_rows].reshape(K, R, E)
+        truth = population.thetas.to(device)[mdp_rows]  # (N, E, 2) x's true type in each episode
     totals = torch.full((N, E), float("nan"), dtype=torch.float64, device=device)  # NaN: not scored
     thetas = torch.empty(N, E, 2, dtype=torch.float64, device=device)
-    curves = _CurveLogger(optimal_G, types, K, R, log)
+    curves = _CurveLogger(optimal_G, types if truth is None else truth, K, R, log)
     bar = (lambda total, desc: progress_bar(total, desc)) if progress_bar is not None else (lambda total, desc: None)
 
     if cfg.mode == "exact":
@@ -258,20 +266,22 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
             if not scored[e]:
                 return
             G = torch.empty(N, dtype=torch.float64, device=device)
-            # rows whose estimate (and so policy, unless it reads the posterior) did not change keep their G
+            mdp_e = mdp_rows[:, e]  # (N,) y's MDP in episode e: x's table then
+            # rows whose estimate (and so policy, unless it reads the posterior) and x's table did not
+            # change keep their G
             changed = torch.ones(N, dtype=torch.bool, device=device)
             if last and not reads_posterior:
-                changed = (theta_e != last["theta"]).any(-1)
+                changed = (theta_e != last["theta"]).any(-1) | (mdp_e != last["mdp"])
                 G[~changed] = last["G"][~changed]
             if changed.any():
                 rows = changed.nonzero()[:, 0]
                 sub = inferred[rows]
                 if policy.candidate_tables is not None:
-                    G[rows] = returns.of_candidates(type_idx[rows], policy.choose(sub), policy.candidate_tables)
+                    G[rows] = returns.of_candidates(mdp_e[rows], policy.choose(sub), policy.candidate_tables)
                 else:
-                    G[rows] = returns.of_tables(type_idx[rows], policy.episode_tables(sub))
+                    G[rows] = returns.of_tables(mdp_e[rows], policy.episode_tables(sub))
             totals[:, e] = G
-            last.update(theta=theta_e, G=G)
+            last.update(theta=theta_e, G=G, mdp=mdp_e)
             curves(totals, thetas, e)
 
         if reads_posterior or cache_dir is None:
@@ -338,7 +348,8 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
     return ProtocolResults(types=types.cpu(), totals=totals.reshape(K, R, E).cpu(),
                            thetas=thetas.reshape(K, R, E, 2).cpu(), optimal=optimal_G.cpu(), mode=cfg.mode,
                            wall_time=time.perf_counter() - start,
-                           type_index=type_keys.cpu(), grid_size=len(grid), shard=cfg.shard)
+                           type_index=type_keys.cpu(), grid_size=len(grid), shard=cfg.shard,
+                           truth=None if truth is None else truth.reshape(K, R, E, 2).cpu())
 
 
 def _stop_now(stop: Callable[[], int | None] | None, where: str) -> None:
@@ -390,9 +401,8 @@ class _ScoringState:
             return 0
         totals[:, :done] = state["totals"].to(totals.device)
         thetas[:, :done] = state["thetas"].to(thetas.device)
-        for key in ("theta", "G"):
-            if f"last_{key}" in state:
-                last[key] = state[f"last_{key}"].to(totals.device)
+        for key in (k for k in state if k.startswith("last_")):
+            last[key[len("last_"):]] = state[key].to(totals.device)
         log.info("test phase: resuming after episode %d of %d (%s)", done, totals.shape[1], self.path)
         return done
 
@@ -403,14 +413,18 @@ class _ScoringState:
 class _CurveLogger:
     """Per-episode figures of the protocol, forwarded to a ``log(metrics, step)`` callback."""
 
-    def __init__(self, optimal, types, K, R, log):
-        self.optimal, self.types, self.K, self.R, self.log = optimal, types, K, R, log
+    def __init__(self, optimal, truth, K, R, log):
+        """``optimal``: the Oracle's G per type (K,) or per (type, run, episode) (K, R, E); ``truth``: x's
+        true type per type (K, 2) or per (partner, episode) (N, E, 2)."""
+        self.optimal, self.truth, self.K, self.R, self.log = optimal, truth, K, R, log
 
     def __call__(self, totals, thetas, e):
         if self.log is None:
             return
         per_type = totals[:, e].reshape(self.K, self.R).mean(1)
-        err = (thetas[:, e] - self.types.repeat_interleave(self.R, 0)).norm(dim=-1).reshape(self.K, self.R).mean(1)
-        run_means = {"total_reward": per_type, "regret": self.optimal - per_type, "inference_error": err}
+        optimal = self.optimal if self.optimal.ndim == 1 else self.optimal[:, :, e].mean(1)
+        truth = self.truth.repeat_interleave(self.R, 0) if self.truth.ndim == 2 else self.truth[:, e]
+        err = (thetas[:, e] - truth).norm(dim=-1).reshape(self.K, self.R).mean(1)
+        run_means = {"total_reward": per_type, "regret": optimal - per_type, "inference_error": err}
         statistics = curve_statistics(run_means)  # the one definition, shared with the results and the report
         self.log({f"eval/{key}": value.item() for key, value in statistics.items()}, e + 1)

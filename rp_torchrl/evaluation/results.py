@@ -49,12 +49,16 @@ class ProtocolResults:
     """``totals[k, r, e]``: total reward of episode e of run r at type k (exact: its expectation
     given theta_e; NaN at the episodes an exact run did not score, ``eval.score_episodes``);
     ``thetas[k, r, e]``: theta_e, the estimate played in that episode (every episode);
-    ``optimal[k]``: G of the best response for type k (the Oracle), for regret."""
+    ``optimal[k]``: G of the best response for type k (the Oracle), for regret.
+
+    A partner whose type changes within a run (``partner=switching``, docs/partners.md) is scored per
+    segment: ``optimal[k, r, e]`` is then G of the best response to x's table in that episode, and
+    ``truth[k, r, e]`` x's true type then (None: ``types[k]`` throughout)."""
 
     types: torch.Tensor  # (K, 2)
     totals: torch.Tensor  # (K, R, E)
     thetas: torch.Tensor  # (K, R, E, 2)
-    optimal: torch.Tensor  # (K,)
+    optimal: torch.Tensor  # (K,), or (K, R, E) per segment
     mode: str = "exact"
     wall_time: float = float("nan")
     meta: dict = field(default_factory=dict)
@@ -63,6 +67,7 @@ class ProtocolResults:
     type_index: torch.Tensor | None = None
     grid_size: int | None = None
     shard: str | None = None
+    truth: torch.Tensor | None = None  # (K, R, E, 2) x's true type per episode, where it changes
 
     def __post_init__(self):
         if self.type_index is None:
@@ -86,13 +91,16 @@ class ProtocolResults:
 
     @property
     def regret(self) -> torch.Tensor:
-        """``G_{theta_test}(pi*_{theta_test}) - total``, (K, R, E)."""
-        return self.optimal[:, None, None] - self.totals
+        """``G_{theta_test}(pi*_{theta_test}) - total``, (K, R, E) (per segment: against the best response
+        to x's table in each episode)."""
+        optimal = self.optimal if self.optimal.ndim == 3 else self.optimal[:, None, None]
+        return optimal - self.totals
 
     @property
     def inference_error(self) -> torch.Tensor:
-        """``|theta_e - theta_test|_2``, (K, R, E)."""
-        return (self.thetas - self.types[:, None, None, :]).norm(dim=-1)
+        """``|theta_e - theta_test|_2``, (K, R, E) (per segment: x's true type in each episode)."""
+        truth = self.truth if self.truth is not None else self.types[:, None, None, :]
+        return (self.thetas - truth).norm(dim=-1)
 
     def per_run(self, quantity: str) -> torch.Tensor:
         """(K, R, E) of one of CURVE_QUANTITIES: total_reward, regret or inference_error."""
@@ -134,7 +142,8 @@ class ProtocolResults:
                             thetas=self.thetas.numpy().astype(np.float32), optimal=self.optimal.numpy(),
                             mode=np.array(self.mode), wall_time=np.array(self.wall_time),
                             type_index=self.type_index.numpy().astype(np.int64), grid_size=np.array(self.grid_size),
-                            shard=np.array(self.shard or ""))
+                            shard=np.array(self.shard or ""),
+                            **({} if self.truth is None else {"truth": self.truth.numpy().astype(np.float32)}))
         atomic_write_bytes(folder / "results.npz", buffer.getvalue())
         atomic_write_bytes(folder / "summary.json", json.dumps(self.summary(), indent=2).encode())
 
@@ -146,7 +155,8 @@ class ProtocolResults:
                    mode=str(data["mode"]), wall_time=float(data["wall_time"]),
                    type_index=torch.from_numpy(data["type_index"]) if "type_index" in data else None,
                    grid_size=int(data["grid_size"]) if "grid_size" in data else None,
-                   shard=(str(data["shard"]) or None) if "shard" in data else None)
+                   shard=(str(data["shard"]) or None) if "shard" in data else None,
+                   truth=torch.from_numpy(data["truth"]).double() if "truth" in data else None)
 
 
 def merge_shards(parts: list[ProtocolResults]) -> tuple[ProtocolResults, list[str]]:
@@ -176,5 +186,6 @@ def merge_shards(parts: list[ProtocolResults]) -> tuple[ProtocolResults, list[st
     merged = ProtocolResults(types=cat("types"), totals=cat("totals"), thetas=cat("thetas"), optimal=cat("optimal"),
                              mode=parts[0].mode, wall_time=float(sum(p.wall_time for p in parts)),
                              meta=dict(parts[0].meta), type_index=index[keep], grid_size=sizes.pop(),
-                             shard=None if not missing else f"{len(present)} of {n_shards} shards")
+                             shard=None if not missing else f"{len(present)} of {n_shards} shards",
+                             truth=None if parts[0].truth is None else cat("truth"))
     return merged, missing

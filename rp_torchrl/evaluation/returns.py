@@ -7,27 +7,18 @@ is solved once (:func:`rp_torchrl.game.episode_return`, exact) and looked up aft
 A pool's members are solved per member for all the types that need it
 (:meth:`FactoredMDP.shared_policy_sums`, the arithmetic of :func:`rp_torchrl.game.tables.value_table`),
 so a protocol with the cached full table and one without give the same totals bit for bit.
-
-:func:`segment_protocol` scores partners whose table changes between episodes (``partner=switching``,
-docs/partners.md): each (partner, episode) is scored at the MDP of the table x plays in that episode,
-against the best response to that table, so its regret is measured per segment.
 """
 
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
 
 import torch
 
 from ..game.kernels import kernel_canonical_actions
 from ..game.mdp import FactoredMDP
-from ..game.partners import PartnerModel, partner_optimal_values, population_mdps
 from ..game.solvers import episode_return
-from ..game.spec import GameSpec, theta_grid
 from ..game.tables import parallel_map
-from ..inference.base import TypeInference
-from ..inference.run import inference_pass, population_episodes
 
 
 class ExpectedReturns:
@@ -106,74 +97,3 @@ class ExpectedReturns:
             memo[pairs[:, 0], pairs[:, 1]] = self._solve_members(pairs[:, 0], pairs[:, 1], candidates)
             values = memo[type_idx, choice]
         return values
-
-
-@dataclass
-class SegmentResults:
-    """What :func:`segment_protocol` measures, per (test type, run, episode): ``totals`` (K, R, E) (G of
-    the table y played, at the MDP of x's table in that episode), ``optimal`` (K, R, E) (G of the best
-    response to x's table in that episode), ``thetas`` (K, R, E, 2) (theta_e) and ``truth`` (K, R, E, 2)
-    (x's true type in that episode); ``types`` (K, 2) the first segment's types.
-
-    Examples:
-        >>> res = segment_protocol(policy, inference, spec, partner=SwitchingPartner(switch_episode=50),
-        ...                        type_step=0.5, runs=3, episodes=100)
-        >>> res.regret.mean(1).amax(0)  # worst-case regret per episode, against each segment's best response
-    """
-
-    types: torch.Tensor
-    totals: torch.Tensor
-    optimal: torch.Tensor
-    thetas: torch.Tensor
-    truth: torch.Tensor
-
-    @property
-    def regret(self) -> torch.Tensor:
-        """Per segment: ``G(pi* of x's table in episode e) - total``, (K, R, E)."""
-        return self.optimal - self.totals
-
-    @property
-    def inference_error(self) -> torch.Tensor:
-        """``|theta_e - x's true type in episode e|_2``, (K, R, E)."""
-        return (self.thetas - self.truth).norm(dim=-1)
-
-
-@torch.no_grad()
-def segment_protocol(policy, inference: TypeInference, spec: GameSpec, *, partner: PartnerModel, type_step: float,
-                     runs: int, episodes: int, seed: int = 0, sample_rows: int = 20_000,
-                     cache_dir=None) -> SegmentResults:
-    """The exact protocol (docs/game.md) for any partner model, scored per segment: the test types
-    Theta_type_step, ``runs`` partners each, ``episodes`` episodes; x's episodes from the partner's
-    population (:func:`~rp_torchrl.inference.run.population_episodes`), the inference module fed as
-    in :func:`~rp_torchrl.evaluation.run_protocol`, and episode e of partner n scored at the MDP of the
-    table n plays in e (``policy``: any :class:`~rp_torchrl.policies.TypeConditionedPolicy`). For a
-    stationary partner this is ``run_protocol``'s exact mode (every episode scored, no shard)."""
-    grid = theta_grid(type_step, name="eval.type_step")
-    K, R, E = len(grid), runs, episodes
-    N = K * R
-    partner.check(spec, mode="exact", grid_size=K, runs=R, episodes=E, per_segment=True)
-    population = partner.population(grid, spec, runs=R, episodes=E)
-    returns = ExpectedReturns(population_mdps(population, spec), spec.horizon)
-    optimal_bank = partner_optimal_values(population, spec, cache_dir=cache_dir)  # (M,)
-    totals, optimal = (torch.empty(N, E, dtype=torch.float64) for _ in range(2))
-    thetas, truth = (torch.empty(N, E, 2, dtype=torch.float64) for _ in range(2))
-    reads_posterior = "theta_posterior" in policy.in_keys
-    type_keys = torch.arange(K)
-
-    def on_episode(e: int, emitted) -> None:
-        inferred = emitted["x"]
-        bank = population.bank_index(e, 1, R)[:, 0]  # (N,) x's table in episode e
-        thetas[:, e], optimal[:, e], truth[:, e] = inferred["theta_t"], optimal_bank[bank], population.thetas[bank]
-        if policy.candidate_tables is not None:
-            totals[:, e] = returns.of_candidates(bank, policy.choose(inferred), policy.candidate_tables)
-        else:
-            totals[:, e] = returns.of_tables(bank, policy.episode_tables(inferred))
-
-    draw = population_episodes(population, spec, type_keys=type_keys, runs=R, seed=seed) if inference.observes else None
-    partner_keys = type_keys.repeat_interleave(R) * R + torch.arange(R).repeat(K)
-    inference_pass({"x": inference}, rows=N, episodes=E, draw=draw, per_draw=max(1, min(E, sample_rows // N)),
-                   true_theta=population.types.repeat_interleave(R, 0), partner_keys=partner_keys,
-                   on_episode=on_episode, with_posterior=reads_posterior, store=False)
-    shape = (K, R, E)
-    return SegmentResults(types=population.types, totals=totals.view(shape), optimal=optimal.view(shape),
-                          thetas=thetas.view(*shape, 2), truth=truth.view(*shape, 2))

@@ -212,17 +212,10 @@ class PartnerModel:
         """Whether x is exactly what the inference assumes (docs/game.md's x on the grid)."""
         return False
 
-    def check(self, spec: GameSpec, *, mode: str, grid_size: int, runs: int, episodes: int,
-              per_segment: bool = False) -> None:
-        """Refuse a protocol this partner cannot take part in (before any work); ``per_segment``: the
-        protocol scores every episode at x's table in that episode (``segment_protocol``)."""
+    def check(self, spec: GameSpec, *, mode: str, grid_size: int, runs: int, episodes: int) -> None:
+        """Refuse a protocol this partner cannot take part in (before any work)."""
         if mode not in MODES:
             raise ValueError(f"eval.mode must be one of {MODES}; got {mode!r}")
-        if not self.stationary and not per_segment:
-            raise ValueError(f"partner={self.name} changes type within a run: run_protocol's results hold one optimum "
-                             "per test type, so its regret cannot be scored there yet; score it per segment with "
-                             "rp_torchrl.evaluation.returns.segment_protocol (benchmarks/partners.py, "
-                             "docs/partners.md)")
 
 
 @dataclass(frozen=True)
@@ -364,10 +357,10 @@ class SwitchingPartner(PartnerModel):
                           switch=switch.view(K, runs).to(device), after=after.view(K, runs).to(device),
                           key=(repr(self),))
 
-    def check(self, spec, *, mode, grid_size, runs, episodes, per_segment=False):
+    def check(self, spec, *, mode, grid_size, runs, episodes):
         if grid_size < 2:
             raise ValueError("partner=switching needs a grid of at least 2 test types (eval.type_step < 2)")
-        super().check(spec, mode=mode, grid_size=grid_size, runs=runs, episodes=episodes, per_segment=per_segment)
+        super().check(spec, mode=mode, grid_size=grid_size, runs=runs, episodes=episodes)
 
 
 # ---------------------------------------------------------------------- replay
@@ -553,7 +546,7 @@ class ReplayPartner(PartnerModel):
     def __repr__(self) -> str:
         return f"ReplayPartner(path={self.path!r}, sha256={self.replay.digest[:16]})"
 
-    def check(self, spec, *, mode, grid_size, runs, episodes, per_segment=False):
+    def check(self, spec, *, mode, grid_size, runs, episodes):
         replay = self.replay
         K, R, E, T = replay.cells.shape
         if mode != "exact":

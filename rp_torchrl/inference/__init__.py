@@ -6,5 +6,6 @@ from .bayes_tau import BayesTauInference
 from .mce_irl import MCEIRLInference
 from .run import given_episodes, inference_pass, sampled_episodes
 
-__all__ = ["BayesInference", "BayesTauInference", "FixedInference", "MCEIRLInference", "OracleInference", "RandomInference",
+__all__ = ["BayesInference", "BayesTauInference", "FixedInference", "MCEIRLInference", "OracleInference",
+           "RandomInference",
            "TypeInference", "check_trajectories", "given_episodes", "inference_pass", "sampled_episodes"]
