@@ -48,8 +48,8 @@ def main(cfg: DictConfig) -> dict:
         results = run_protocol(psi, inference.to(ctx.device), spec, protocol, seed=cfg.seed, device=ctx.device,
                                progress_bar=ctx.progress_bar, log=ctx.log, cache_dir=ctx.cache_dir,
                                checkpoint_file=ctx.test_phase_file, resume=ctx.resume, stop=ctx.stop, partner=partner)
-    summary = save_outputs(ctx, cfg.algo.name, results, {"algo": cfg.algo.name, "seed": cfg.seed,
-                                                         "train_time_s": round(train_time, 2)}, cfg)
+    summary = save_outputs(ctx, cfg.algo.name, results, extra={"algo": cfg.algo.name, "seed": cfg.seed,
+                                                               "train_time_s": round(train_time, 2)}, cfg=cfg)
     ctx.close()
     return summary
 

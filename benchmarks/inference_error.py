@@ -90,7 +90,7 @@ def main(argv=None) -> None:
         if e % 50 == 0 or e == args.episodes:
             print(f"  episode {e}/{args.episodes}  {time.perf_counter() - start:.0f} s", flush=True)
 
-    est = simulate_inference(modules, theta, args.episodes, spec, torch.Generator().manual_seed(args.seed),
+    est = simulate_inference(modules, theta, args.episodes, spec, generator=torch.Generator().manual_seed(args.seed),
                              rows_per_chunk=args.rows_per_chunk, progress=progress)
     simulate_s = time.perf_counter() - start
     tables = {name: summarise(v, theta, args.runs, args.report, spec) for name, v in est.items()}

@@ -49,7 +49,7 @@ def populations(switch_episode: int) -> dict:
 
 def agents(spec: GameSpec, cache_dir, hazard: float) -> dict:
     """name -> (policy, a function making its inference module)."""
-    risk = RiskPoolPolicy.from_grids(0.1, eps=0.25, spec=spec, cache_dir=cache_dir)
+    risk = RiskPoolPolicy.from_grids(grid_step=0.1, eps=0.25, spec=spec, cache_dir=cache_dir)
     return {
         "FixedBest": (fixed_policy("mean", spec, cache_dir=cache_dir), lambda: FixedInference(spec)),
         "AdaptPool_0.25 + MCE-IRL": (PoolPolicy.from_grid(0.25, spec, cache_dir=cache_dir),

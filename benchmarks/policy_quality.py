@@ -51,7 +51,7 @@ class QualityScorer:
                                 episode_return(self.mdp, uniform, self.spec.horizon)])
 
         self.g_best, self.g_uniform = cached("quality_reference_G", (self.spec.to_dict(), self.thetas),
-                                             reference_returns, cache_dir)
+                                             reference_returns, cache_dir=cache_dir)
 
     def returns(self, policy: TypeConditionedPolicy) -> torch.Tensor:
         """G_theta(psi(., theta)) at every test type, (K,) float64."""

@@ -36,7 +36,7 @@ def main() -> None:
     torch.set_num_threads(1)
 
     spec = GameSpec()
-    risk = RiskPoolPolicy.from_grids(0.1, eps=0.25, spec=spec, cache_dir=args.cache)
+    risk = RiskPoolPolicy.from_grids(grid_step=0.1, eps=0.25, spec=spec, cache_dir=args.cache)
     grid, pool, regret = risk.grid, risk.points, risk.regret
     true = torch.tensor(args.theta, dtype=torch.float64)
     k_true = int(nearest_grid_index(true[None], grid))

@@ -23,7 +23,7 @@ from .policies.baselines import BestResponsePolicy, fixed_policy
 from .policies.base import TypeConditionedPolicy
 from .policies.dqn import AdaptDQNPolicy
 from .policies.pool import PoolPolicy
-from .policies.risk import POLICY_UPDATES, RULES, RiskPoolPolicy, check_level
+from .policies.risk import POLICY_UPDATES, RULES, PosteriorPoolPolicy, check_level
 from .inference.base import TypeInference
 from .run import CHECKPOINT_FILE, RunContext, check_config, check_partner
 from .training import AdaptDQNTrainer
@@ -48,7 +48,8 @@ def best_response(*, spec: GameSpec, ctx: RunContext) -> BestResponsePolicy:
 def fixed(criterion: str, candidate_step: float = 0.1, type_step: float = 0.1, *, spec: GameSpec,
           ctx: RunContext) -> PoolPolicy:
     """FixedMM (criterion "minimax") or FixedBest ("mean"): one best response chosen by its J-regret."""
-    policy = fixed_policy(criterion, spec, candidate_step, type_step, cache_dir=ctx.cache_dir).to(ctx.device)
+    policy = fixed_policy(criterion, spec, candidate_step=candidate_step, type_step=type_step,
+                          cache_dir=ctx.cache_dir).to(ctx.device)
     choice = policy.choice
     log.info("Fixed (%s): pi* of theta=%s, worst J-regret %.4f, mean J-regret %.4f", criterion,
              choice.theta.tolist(), choice.worst_regret, choice.mean_regret)
@@ -67,12 +68,13 @@ def _check_fixed(criterion: str, candidate_step: float = 0.1, type_step: float =
     grid_points_per_side(type_step, "algo.train.type_step")
 
 
-def _check_adaptpool_posterior(rule: str = "risk", eps: float = 0.25, level: float = 0.99, update: str = "episode",
-                               grid_step: float | None = None, grid_points=None, **_) -> None:
+def _check_adaptpool_posterior(rule: str = "risk", eps: float = 0.25, level: float = 0.99,
+                               update_every: str = "episode", grid_step: float | None = None, grid_points=None,
+                               **_) -> None:
     if rule not in RULES:
         raise ValueError(f"algo.rule must be one of {RULES}; got {rule!r}")
-    if update not in POLICY_UPDATES:
-        raise ValueError(f"algo.update must be one of {POLICY_UPDATES}; got {update!r}")
+    if update_every not in POLICY_UPDATES:
+        raise ValueError(f"algo.update_every must be one of {POLICY_UPDATES}; got {update_every!r}")
     grid_points_per_side(eps, "algo.eps")
     check_level(level)
     if grid_step is None and grid_points is None:
@@ -141,9 +143,9 @@ def check_policy(policy) -> TypeConditionedPolicy:
     return policy
 
 
-def adaptpool_posterior(rule: str = "risk", eps: float = 0.25, level: float = 0.99, update: str = "episode",
-                        grid_step: float | None = None, grid_points=None, *, spec: GameSpec,
-                        ctx: RunContext) -> "RiskPoolPolicy":
+def adaptpool_posterior(rule: str = "risk", *, eps: float = 0.25, level: float = 0.99, update_every: str = "episode",
+                        grid_step: float | None = None, grid_points=None, spec: GameSpec,
+                        ctx: RunContext) -> PosteriorPoolPolicy:
     """adaptpool_risk / adaptpool_minimax: the candidates are the best responses of Theta_eps; each
     episode (or step) the one of least posterior-expected regret (``rule="risk"``) or of least
     worst regret over the credible set of mass ``level`` (``"minimax"``). The regret table over
@@ -156,8 +158,9 @@ def adaptpool_posterior(rule: str = "risk", eps: float = 0.25, level: float = 0.
         grid_points = [[float(v) for v in point] for point in grid_points]  # Hydra hands ListConfigs
         grid_step = None
     start = time.perf_counter()
-    policy = RiskPoolPolicy.from_grids(grid_step, grid_points, eps, spec, rule=rule, level=level, update=update,
-                                       cache_dir=ctx.cache_dir).to(ctx.device)
+    policy = PosteriorPoolPolicy.from_grids(grid_step=grid_step, grid_points=grid_points, eps=eps, spec=spec, rule=rule,
+                                            level=level, update_every=update_every,
+                                            cache_dir=ctx.cache_dir).to(ctx.device)
     seconds = time.perf_counter() - start
     regret = policy.regret
     log.info("adaptpool_%s: %d candidates (Theta_%s) x %d posterior grid points, regret table in %.1f s "
@@ -167,8 +170,8 @@ def adaptpool_posterior(rule: str = "risk", eps: float = 0.25, level: float = 0.
     return policy
 
 
-def adaptdqn(target: str = "qstar", checkpoint: str | None = None, resume: bool = False,
-             checkpoint_every: int | None = None, *, spec: GameSpec, ctx: RunContext, **trainer_args):
+def adaptdqn(target: str = "qstar", *, checkpoint: str | None = None, resume: bool = False,
+             checkpoint_every: int | None = None, spec: GameSpec, ctx: RunContext, **trainer_args):
     """AdaptDQN (Algorithm 3): one Q-network on the state augmented with theta, trained on
     Theta_0.25 (``target="qstar"``: the paper's regression on Q*; ``"td"``: standard DQN).
 

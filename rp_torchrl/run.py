@@ -248,7 +248,7 @@ def provenance(cfg: DictConfig, ctx: RunContext) -> dict[str, Any]:
     }
 
 
-def save_outputs(ctx: RunContext, name: str, results: ProtocolResults, extra: dict | None = None,
+def save_outputs(ctx: RunContext, name: str, results: ProtocolResults, *, extra: dict | None = None,
                  cfg: DictConfig | None = None) -> dict:
     """results.npz, summary.json, PNG and PDF figures (the PNGs also sent to TensorBoard as images), then the resolved
     config (``run_config.yaml``, last: its presence marks a finished run)."""

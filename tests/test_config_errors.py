@@ -61,7 +61,7 @@ TABLE = {
     "algo.eps": (["algo=adaptpool"], [0.3, 0, "x"], "divides 2"),
     "algo.rule": (["algo=adaptpool_risk"], ["median"], "one of ('risk', 'minimax')"),
     "algo.level": (["algo=adaptpool_minimax"], [0, 1.5, "x"], "(0, 1]"),
-    "algo.update": (["algo=adaptpool_risk"], ["sometimes"], "one of ('episode', 'step')"),
+    "algo.update_every": (["algo=adaptpool_risk"], ["sometimes"], "one of ('episode', 'step')"),
     "algo.train.criterion": (["algo=fixedmm"], ["median"], "one of"),
     "algo.train.candidate_step": (["algo=fixedmm"], [0.3], "divides 2"),
     "algo.train.type_step": (["algo=fixedbest"], [0.3], "divides 2"),
@@ -76,8 +76,8 @@ TABLE = {
     "algo.train.minibatch_size": (["algo=adaptdqn"], [0], "integer >= 1"),
     "algo.train.lr": (["algo=adaptdqn"], [0, -1, "x"], "number"),
     "algo.train.lr_final": (["algo=adaptdqn"], [1.0, -1], "algo.train.lr_final"),
-    "algo.train.eps_init": (["algo=adaptdqn"], [2.0, "x"], "algo.train.eps_init"),
-    "algo.train.eps_end": (["algo=adaptdqn"], [-0.5], "algo.train.eps_end"),
+    "algo.train.exploration_init": (["algo=adaptdqn"], [2.0, "x"], "algo.train.exploration_init"),
+    "algo.train.exploration_end": (["algo=adaptdqn"], [-0.5], "algo.train.exploration_end"),
     "algo.train.train_grid_step": (["algo=adaptdqn"], [0.3], "divides 2"),
     "algo.train.target_scale": (["algo=adaptdqn"], [0, -1, "x"], "algo.train.target_scale"),
     "algo.train.replay_size": (["algo=adaptdqn"], [0], "integer >= 1"),
@@ -85,8 +85,8 @@ TABLE = {
     "algo.train.num_threads": (["algo=adaptdqn"], [0, "x"], "algo.train.num_threads"),
 }
 # Fields that are not a user's input: Hydra's targets, and names and links composed from other fields.
-NOT_INPUT = {"_target_", "algo.name", "algo.train.eps", "algo.train.rule", "algo.train.level", "algo.train.update",
-             "algo.train.grid_step", "algo.train.grid_points", "logger.project"}
+NOT_INPUT = {"_target_", "algo.name", "algo.train.eps", "algo.train.rule", "algo.train.level",
+             "algo.train.update_every", "algo.train.grid_step", "algo.train.grid_points", "logger.project"}
 # Every field of the partner and bayes_tau groups lives in their own table (tests/test_partners.py).
 OTHER_TABLES = ("partner.", "inference.tau", "inference.taus", "inference.hazard")
 

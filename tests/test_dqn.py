@@ -230,7 +230,7 @@ def test_unknown_training_mode_raises_naming_the_allowed_ones(q_cache):
         AdaptDQNTrainer(target="sarsa", cache_dir=q_cache)
 
 
-@pytest.mark.parametrize("bad", [dict(num_envs=0), dict(eps_init=0.01, eps_end=0.5), dict(lr=0.0),
+@pytest.mark.parametrize("bad", [dict(num_envs=0), dict(exploration_init=0.01, exploration_end=0.5), dict(lr=0.0),
                                  dict(train_grid_step=0.3), dict(target_update_tau=0.0)])
 def test_bad_training_arguments_raise(q_cache, bad):
     with pytest.raises(ValueError):

@@ -300,8 +300,8 @@ def test_protocol_simulation_and_infer_share_one_pass():
     streamed = streamed_episodes(PartnerSampler(x_policy(grid), SPEC), type_idx, type_keys=keys, runs=runs, seed=seed)
     cells, actions = (x.long() for x in streamed(0, E))
     torch.testing.assert_close(module.infer(cells, actions)[:, :E], protocol, rtol=0, atol=0)
-    simulated = simulate_inference({"m": module}, grid[type_idx], E, SPEC, torch.Generator().manual_seed(seed),
-                                   rows_per_chunk=54)["m"]
+    simulated = simulate_inference({"m": module}, grid[type_idx], E, SPEC,
+                                   generator=torch.Generator().manual_seed(seed), rows_per_chunk=54)["m"]
     g = torch.Generator().manual_seed(seed)
     sampler = PartnerSampler(x_policy(grid), SPEC)
     draws = [sampler.sample(type_idx.repeat_interleave(3), g) for _ in range(2)]
@@ -317,7 +317,7 @@ def thousand_episodes():
     see the same episodes. About 13 s on this 2-core machine."""
     theta = theta_grid(0.5)
     est = simulate_inference({"mce": MCEIRLInference(SPEC), "bayes": BayesInference(SPEC)}, theta, 1000, SPEC,
-                             torch.Generator().manual_seed(0))
+                             generator=torch.Generator().manual_seed(0))
     return theta, est
 
 

@@ -14,8 +14,8 @@ from rp_torchrl.evaluation import EvalConfig, run_protocol
 from rp_torchrl.game import GameSpec, episode_return, gathering_mdp, theta_grid
 from rp_torchrl.game.tables import best_responses, value_table
 from rp_torchrl.inference import BayesInference, MCEIRLInference
-from rp_torchrl.policies import (MinimaxPoolPolicy, RiskPoolPolicy, credible_order, credible_set,
-                                 credible_worst_regret, expected_regret, g_regret_table, pick_min_rows)
+from rp_torchrl.policies import (MinimaxPoolPolicy, PosteriorPoolPolicy, RiskPoolPolicy, credible_order,
+                                 credible_set, credible_worst_regret, expected_regret, g_regret_table, pick_min_rows)
 
 torch.set_num_threads(1)
 SPEC = GameSpec()
@@ -30,12 +30,12 @@ def cache(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def risk(cache):
-    return RiskPoolPolicy.from_grids(GRID_STEP, eps=EPS, spec=SPEC, cache_dir=cache)
+    return RiskPoolPolicy.from_grids(grid_step=GRID_STEP, eps=EPS, spec=SPEC, cache_dir=cache)
 
 
 @pytest.fixture(scope="module")
 def minimax(cache):
-    return MinimaxPoolPolicy.from_grids(GRID_STEP, eps=EPS, spec=SPEC, cache_dir=cache)
+    return MinimaxPoolPolicy.from_grids(grid_step=GRID_STEP, eps=EPS, spec=SPEC, cache_dir=cache)
 
 
 def random_posteriors(n: int, k: int, seed: int = 0, sparsity: float = 0.6) -> torch.Tensor:
@@ -62,7 +62,7 @@ def test_regret_table_is_the_exact_g_regret_and_is_cached(risk, cache):
     assert torch.allclose(risk.regret, expected, atol=1e-9, rtol=0)
     assert torch.equal(risk.tables, cand)
     assert len(list(cache.glob("G_table-*.pt"))) == 1
-    again = g_regret_table(grid, cand, SPEC, cache)  # a hit: same file, same table
+    again = g_regret_table(grid, cand, SPEC, cache_dir=cache)  # a hit: same file, same table
     assert torch.equal(again, risk.regret) and len(list(cache.glob("G_table-*.pt"))) == 1
 
 
@@ -162,10 +162,17 @@ def test_minimax_rule_matches_brute_force(minimax):
 
 
 def test_minimax_level_is_a_config(cache):
-    loose = RiskPoolPolicy.from_grids(GRID_STEP, eps=EPS, spec=SPEC, rule="minimax", level=0.5, cache_dir=cache)
+    loose = PosteriorPoolPolicy.from_grids(grid_step=GRID_STEP, eps=EPS, spec=SPEC, rule="minimax", level=0.5,
+                                           cache_dir=cache)
     assert loose.rule == "minimax" and loose.level == 0.5
     w = torch.tensor([[0.6] + [0.4 / 24] * 24], dtype=torch.float64)
     assert int(loose.pick(w)) == brute_pick(loose.regret[0])  # at 0.5 the set is grid point 0 alone
+
+
+def test_risk_and_minimax_pool_policies_are_the_posterior_pool_with_their_rule(risk, minimax):
+    assert isinstance(risk, PosteriorPoolPolicy) and risk.rule == "risk"
+    assert isinstance(minimax, PosteriorPoolPolicy) and minimax.rule == "minimax"
+    assert PosteriorPoolPolicy(risk.grid, risk.points, risk.tables, risk.regret, spec=SPEC).rule == "risk"
 
 
 # ---------------------------------------------------------------- refused inputs
@@ -199,7 +206,7 @@ def test_missing_posterior_is_refused(risk):
 
 def test_grid_mismatch_is_refused_at_construction(risk, cache):
     with pytest.raises(ValueError, match="9 points|25 points"):
-        RiskPoolPolicy.from_grids(GRID_STEP, eps=EPS, spec=SPEC, cache_dir=cache,
+        RiskPoolPolicy.from_grids(grid_step=GRID_STEP, eps=EPS, spec=SPEC, cache_dir=cache,
                                   inference=BayesInference(SPEC, grid_step=1.0))
     with pytest.raises(ValueError, match="has 25 points but"):
         risk.check_inference(BayesInference(SPEC, grid_step=1.0))
@@ -215,14 +222,14 @@ def test_grid_mismatch_is_refused_at_construction(risk, cache):
     assert torch.equal(built.regret, risk.regret)
 
 
-def test_bad_rule_and_update_are_refused(risk):
-    args = (risk.grid, risk.points, risk.tables, risk.regret, SPEC)
+def test_bad_rule_and_update_every_are_refused(risk):
+    args = (risk.grid, risk.points, risk.tables, risk.regret)
     with pytest.raises(ValueError, match="algo.rule"):
-        RiskPoolPolicy(*args, rule="cvar")
-    with pytest.raises(ValueError, match="algo.update"):
-        RiskPoolPolicy(*args, update="run")
+        PosteriorPoolPolicy(*args, spec=SPEC, rule="cvar")
+    with pytest.raises(ValueError, match="algo.update_every"):
+        RiskPoolPolicy(*args, spec=SPEC, update_every="run")
     with pytest.raises(ValueError, match="regret must have shape"):
-        RiskPoolPolicy(risk.grid, risk.points, risk.tables, risk.regret[:, :4], SPEC)
+        RiskPoolPolicy(risk.grid, risk.points, risk.tables, risk.regret[:, :4], spec=SPEC)
 
 
 def test_action_table_is_the_pick_under_a_certain_posterior(risk):
@@ -235,7 +242,7 @@ def test_action_table_is_the_pick_under_a_certain_posterior(risk):
 # ---------------------------------------------------------------- the TorchRL pipeline
 @pytest.fixture(scope="module")
 def short_policies(cache):
-    return {rule: RiskPoolPolicy.from_grids(GRID_STEP, eps=EPS, spec=SHORT, rule=rule, cache_dir=cache)
+    return {rule: PosteriorPoolPolicy.from_grids(grid_step=GRID_STEP, eps=EPS, spec=SHORT, rule=rule, cache_dir=cache)
             for rule in ("risk", "minimax")}
 
 
@@ -243,8 +250,8 @@ def short_policies(cache):
 def test_runs_in_env_rollout_behind_bayes_inference(short_policies, rule):
     """Batch 64, three episodes: the action is the held candidate's, chosen from the posterior
     at each episode's first step; the posterior (and so possibly the choice) changes only between episodes."""
-    policy = RiskPoolPolicy(short_policies[rule].grid, short_policies[rule].points, short_policies[rule].tables,
-                            short_policies[rule].regret, SHORT, rule=rule)
+    policy = PosteriorPoolPolicy(short_policies[rule].grid, short_policies[rule].points, short_policies[rule].tables,
+                                 short_policies[rule].regret, spec=SHORT, rule=rule)
     assert "theta_posterior" in policy.in_keys
     theta = torch.rand(64, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(3)) * 2 - 1
     env = TransformedEnv(GatheringEnv(SHORT, batch_size=64, theta=theta, seed=0),
@@ -267,8 +274,8 @@ def test_runs_in_env_rollout_behind_bayes_inference(short_policies, rule):
 
 def test_per_step_update_follows_a_per_step_posterior(short_policies):
     base = short_policies["risk"]
-    policy = RiskPoolPolicy(base.grid, base.points, base.tables, base.regret, SHORT, update="step")
-    held = RiskPoolPolicy(base.grid, base.points, base.tables, base.regret, SHORT, update="episode")
+    policy = RiskPoolPolicy(base.grid, base.points, base.tables, base.regret, spec=SHORT, update_every="step")
+    held = RiskPoolPolicy(base.grid, base.points, base.tables, base.regret, spec=SHORT, update_every="episode")
     theta = torch.rand(64, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(4)) * 2 - 1
     make_env = lambda: TransformedEnv(GatheringEnv(SHORT, batch_size=64, theta=theta, seed=1),  # noqa: E731
                                       ThetaTransform(BayesInference(SHORT, grid_step=GRID_STEP, update_every="step")))
@@ -321,7 +328,7 @@ def test_hydra_algos_select_bayes_and_build_the_policy(tmp_path):
             inference = instantiate(cfg.inference, _partial_=True)(spec=SPEC)
             ctx = RunContext(output_dir=tmp_path, cache_dir=tmp_path / "cache")
             policy = instantiate(cfg.algo.train, _partial_=True)(spec=SPEC, ctx=ctx)
-            assert isinstance(policy, RiskPoolPolicy) and policy.rule == algo.split("_")[1]
+            assert isinstance(policy, PosteriorPoolPolicy) and policy.rule == algo.split("_")[1]
             policy.check_inference(inference)
         cfg = compose("config", overrides=["algo=adaptpool_risk", "inference=mce_irl"])
         with pytest.raises(ValueError, match="inference=bayes"):
@@ -332,7 +339,7 @@ def test_rollout_and_exact_protocols_agree_within_monte_carlo_error(cache):
     """Three episodes (the prior, then posteriors that differ run by run): at every type and
     episode the mean total of the sampled TorchRL pipeline and that of the exact evaluator agree
     within 4.5 standard errors of their difference."""
-    policy = RiskPoolPolicy.from_grids(1.0, eps=EPS, spec=SPEC, cache_dir=cache)
+    policy = RiskPoolPolicy.from_grids(grid_step=1.0, eps=EPS, spec=SPEC, cache_dir=cache)
     cfg = dict(type_step=1.0, runs=48, episodes=3)
     exact = run_protocol(policy, BayesInference(SPEC, grid_step=1.0), SPEC, EvalConfig(**cfg), seed=0)
     rollout = run_protocol(policy, BayesInference(SPEC, grid_step=1.0), SPEC, EvalConfig(**cfg, mode="rollout"), seed=0)

@@ -116,8 +116,8 @@ def _tensor_entry(value=None):
 
 def test_cache_hit_and_files(tmp_path):
     compute, calls = _tensor_entry()
-    a = cached("t", (1,), compute, tmp_path, expect=((6,), torch.float64))
-    b = cached("t", (1,), compute, tmp_path, expect=((6,), torch.float64))
+    a = cached("t", (1,), compute, cache_dir=tmp_path, expect=((6,), torch.float64))
+    b = cached("t", (1,), compute, cache_dir=tmp_path, expect=((6,), torch.float64))
     assert torch.equal(a, b) and len(calls) == 1
     assert [p.name for p in tmp_path.iterdir()] == [entry_path("t", (1,), tmp_path).name]  # no lock or temp files left
 
@@ -125,10 +125,10 @@ def test_cache_hit_and_files(tmp_path):
 def test_the_key_holds_the_code_version(tmp_path, monkeypatch):
     compute, calls = _tensor_entry()
     first = entry_path("t", (1,), tmp_path)
-    cached("t", (1,), compute, tmp_path)
+    cached("t", (1,), compute, cache_dir=tmp_path)
     monkeypatch.setattr(tables, "code_version", lambda: "other-code")
     assert entry_path("t", (1,), tmp_path) != first
-    cached("t", (1,), compute, tmp_path)
+    cached("t", (1,), compute, cache_dir=tmp_path)
     assert len(calls) == 2
 
 
@@ -147,15 +147,15 @@ def test_the_code_version_follows_the_code_not_its_documentation(tmp_path):
 @pytest.mark.parametrize("damage", ["truncate", "garbage", "empty"])
 def test_corrupt_entries_are_reported_and_recomputed(tmp_path, caplog, damage):
     compute, calls = _tensor_entry()
-    cached("t", (1,), compute, tmp_path)
+    cached("t", (1,), compute, cache_dir=tmp_path)
     path = entry_path("t", (1,), tmp_path)
     data = path.read_bytes()
     path.write_bytes({"truncate": data[: len(data) // 2], "garbage": os.urandom(200), "empty": b""}[damage])
     with caplog.at_level(logging.WARNING, logger="rp_torchrl.game.tables"):
-        value = cached("t", (1,), compute, tmp_path)
+        value = cached("t", (1,), compute, cache_dir=tmp_path)
     assert torch.equal(value, torch.arange(6, dtype=torch.float64)) and len(calls) == 2
     assert str(path) in caplog.text
-    assert torch.equal(cached("t", (1,), compute, tmp_path), value) and len(calls) == 2  # rewritten soundly
+    assert torch.equal(cached("t", (1,), compute, cache_dir=tmp_path), value) and len(calls) == 2  # rewritten soundly
 
 
 def test_foreign_tensors_under_an_entrys_name_are_refused(tmp_path, caplog):
@@ -164,7 +164,7 @@ def test_foreign_tensors_under_an_entrys_name_are_refused(tmp_path, caplog):
     tmp_path.mkdir(exist_ok=True)
     torch.save(torch.zeros(6, dtype=torch.float64), path)  # a bare tensor, no checksum
     with caplog.at_level(logging.WARNING):
-        assert torch.equal(cached("t", (1,), compute, tmp_path), torch.arange(6, dtype=torch.float64))
+        assert torch.equal(cached("t", (1,), compute, cache_dir=tmp_path), torch.arange(6, dtype=torch.float64))
     assert len(calls) == 1 and str(path) in caplog.text
 
     entry = torch.load(path, weights_only=True)
@@ -172,7 +172,7 @@ def test_foreign_tensors_under_an_entrys_name_are_refused(tmp_path, caplog):
     torch.save(entry, path)
     caplog.clear()
     with caplog.at_level(logging.WARNING):
-        assert torch.equal(cached("t", (1,), compute, tmp_path), torch.arange(6, dtype=torch.float64))
+        assert torch.equal(cached("t", (1,), compute, cache_dir=tmp_path), torch.arange(6, dtype=torch.float64))
     assert len(calls) == 2 and "checksum" in caplog.text
 
     other = torch.ones(3, dtype=torch.float32)  # a sound entry of the wrong shape and dtype
@@ -180,14 +180,14 @@ def test_foreign_tensors_under_an_entrys_name_are_refused(tmp_path, caplog):
     torch.save(entry, path)
     caplog.clear()
     with caplog.at_level(logging.WARNING):
-        assert cached("t", (1,), compute, tmp_path, expect=((6,), torch.float64)).shape == (6,)
+        assert cached("t", (1,), compute, cache_dir=tmp_path, expect=((6,), torch.float64)).shape == (6,)
     assert len(calls) == 3 and "shapes" in caplog.text
 
     moved = entry_path("t", (2,), tmp_path)  # a sound entry copied under another key's name
     os.replace(path, moved)
     caplog.clear()
     with caplog.at_level(logging.WARNING):
-        cached("t", (2,), compute, tmp_path)
+        cached("t", (2,), compute, cache_dir=tmp_path)
     assert len(calls) == 4 and "another key" in caplog.text
 
 
@@ -212,7 +212,7 @@ def test_a_pickle_in_the_cache_never_runs(tmp_path, caplog, writer):
             torch.save({"format": tables.CACHE_FORMAT, "value": _Malicious()}, f)
     assert not marker.exists()  # writing it ran nothing either
     with caplog.at_level(logging.WARNING):
-        value = cached("t", (1,), compute, tmp_path)
+        value = cached("t", (1,), compute, cache_dir=tmp_path)
     assert not marker.exists()
     assert len(calls) == 1 and torch.equal(value, torch.arange(6, dtype=torch.float64))
     assert str(path) in caplog.text
@@ -233,7 +233,7 @@ def test_stale_lock_files_are_removed_and_parallel_callers_compute_once(tmp_path
 
     def job():
         barrier.wait()
-        results.append(cached("t", (1,), compute, tmp_path))
+        results.append(cached("t", (1,), compute, cache_dir=tmp_path))
 
     threads = [threading.Thread(target=job) for _ in range(4)]
     for t in threads:

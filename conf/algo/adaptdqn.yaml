@@ -18,8 +18,8 @@ train:
   minibatch_size: 1024
   lr: 0.01                  # cosine from lr to lr_final over training
   lr_final: 1.0e-05
-  eps_init: 1.0             # epsilon-greedy, linear from eps_init to eps_end over training
-  eps_end: 0.01
+  exploration_init: 1.0     # epsilon-greedy, linear from exploration_init to exploration_end over training
+  exploration_end: 0.01
   train_grid_step: 0.25     # Theta_train
   target_scale: null        # null: 1 - gamma (the network predicts (1 - gamma) Q)
   replay_size: 1000000      # td only

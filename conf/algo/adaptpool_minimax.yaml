@@ -9,12 +9,12 @@ name: adaptpool_minimax
 rule: minimax
 eps: 0.25            # candidates: best responses of Theta_eps (0.1: all those of Theta_0.1)
 level: 0.99          # minimax: mass of the credible set, in (0, 1]
-update: episode      # episode | step (step: for a posterior that changes every step, eval.mode=rollout)
+update_every: episode  # episode | step (step: for a posterior that changes every step, eval.mode=rollout)
 train:
   _target_: rp_torchrl.algos.adaptpool_posterior
   rule: ${..rule}
   eps: ${..eps}
   level: ${..level}
-  update: ${..update}
+  update_every: ${..update_every}
   grid_step: ${oc.select:inference.grid_step,null}
   grid_points: ${oc.select:inference.grid_points,null}

@@ -47,7 +47,7 @@ def figures(ctx: BenchContext) -> list[Figure]:
     theta_true = types.repeat_interleave(runs, 0)
     type_idx = torch.arange(len(types)).repeat_interleave(runs)
     estimates = simulate_inference({"mce": MCEIRLInference(spec)}, theta_true, episodes, spec,
-                                   torch.Generator().manual_seed(0))["mce"]  # (N, E + 1, 2)
+                                   generator=torch.Generator().manual_seed(0))["mce"]  # (N, E + 1, 2)
     policy, which = _network(spec)
     mdps = gathering_mdp(types, spec)
     N = len(type_idx)

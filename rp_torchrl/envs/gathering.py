@@ -76,7 +76,7 @@ class GatheringEnv(EnvBase):
 
     _supports_set_state = True  # a reset may set the partners' types through "theta"
 
-    def __init__(self, spec: GameSpec | None = None, batch_size: int = 1, theta=None,
+    def __init__(self, spec: GameSpec | None = None, *, batch_size: int = 1, theta=None,
                  theta_sampler: ThetaSampler | None = None, device="cpu", seed: int | None = None,
                  dtype: torch.dtype = torch.float32, partner: Population | None = None):
         if isinstance(batch_size, (tuple, list, torch.Size)):

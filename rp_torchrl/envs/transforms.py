@@ -24,7 +24,7 @@ from ..inference.base import TypeInference
 
 
 class ThetaTransform(Transform):
-    def __init__(self, inference: TypeInference, out_key: str = "theta_t", observation_key: str = "observation",
+    def __init__(self, inference: TypeInference, *, out_key: str = "theta_t", observation_key: str = "observation",
                  augmented_key: str = "observation_aug", posterior_key: str = "theta_posterior"):
         super().__init__(in_keys=[], out_keys=[out_key, augmented_key])
         if not isinstance(inference, TypeInference):

@@ -122,21 +122,21 @@ def log_spaced_episodes(episodes: int, per_decade: int = 20) -> list[int]:
     return sorted(points)
 
 
-def scored_episodes(spec, episodes: int) -> list[int]:
-    """The 1-based episodes that ``eval.score_episodes`` asks for, checked."""
-    if isinstance(spec, str):
-        if spec not in SCORE_EPISODES:
+def scored_episodes(choice, episodes: int) -> list[int]:
+    """The 1-based episodes that ``eval.score_episodes`` (``choice``: "all", "log" or a list) asks for, checked."""
+    if isinstance(choice, str):
+        if choice not in SCORE_EPISODES:
             raise ValueError(f"eval.score_episodes must be one of {SCORE_EPISODES} or a list of episodes "
-                             f"in 1..{episodes}; got {spec!r}")
-        return list(range(1, episodes + 1)) if spec == "all" else log_spaced_episodes(episodes)
+                             f"in 1..{episodes}; got {choice!r}")
+        return list(range(1, episodes + 1)) if choice == "all" else log_spaced_episodes(episodes)
     try:
-        chosen = sorted({int(e) for e in spec if not isinstance(e, bool) and int(e) == e})
-        ok = len(chosen) == len(set(spec)) and len(chosen) > 0
+        chosen = sorted({int(e) for e in choice if not isinstance(e, bool) and int(e) == e})
+        ok = len(chosen) == len(set(choice)) and len(chosen) > 0
     except (TypeError, ValueError):
         ok = False
     if not ok or chosen[0] < 1 or chosen[-1] > episodes:
         raise ValueError(f"eval.score_episodes must be one of {SCORE_EPISODES} or a non-empty list of episodes "
-                         f"in 1..{episodes}; got {spec!r}")
+                         f"in 1..{episodes}; got {choice!r}")
     return chosen
 
 
@@ -191,7 +191,7 @@ def _inference_key(inference: TypeInference, spec: GameSpec, types, runs, episod
 
 
 @torch.no_grad()
-def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: GameSpec, cfg: EvalConfig,
+def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: GameSpec, cfg: EvalConfig, *,
                  seed: int = 0, device="cpu", progress_bar: Callable[[int, str], object] | None = None,
                  log: Callable[[dict, int], None] | None = None, sample_rows: int = 20_000,
                  cache_dir=None, checkpoint_file: str | Path | None = None, resume: bool = False,
@@ -306,7 +306,7 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
                 return _inference_pass(inference, spec, **pass_args, on_episode=tick, store=True).cpu()
 
             key = _inference_key(inference, spec, types, R, E, seed, STREAMS, device) + population.key  # x's model too
-            inferred_thetas = cached("inference_pass", key, compute, cache_dir).to(device)
+            inferred_thetas = cached("inference_pass", key, compute, cache_dir=cache_dir).to(device)
             progress = bar(E, "test phase: returns (exact)")
             state = None if checkpoint_file is None else _ScoringState(
                 checkpoint_file, fingerprint=_scoring_fingerprint(key, policy, cfg))

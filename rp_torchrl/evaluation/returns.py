@@ -24,7 +24,7 @@ from ..game.tables import parallel_map
 class ExpectedReturns:
     """``G[k, table]`` for the types of ``mdps`` (K rows) and any deterministic tables."""
 
-    def __init__(self, mdps: FactoredMDP, horizon: int, rows_per_batch: int = 512, full_table=None):
+    def __init__(self, mdps: FactoredMDP, horizon: int, *, rows_per_batch: int = 512, full_table=None):
         """``full_table(candidates) -> (K, P)``, if given, supplies every candidate's G at once
         (e.g. from the disk cache) instead of solving the pairs as they come."""
         self.mdps, self.horizon, self.rows_per_batch = mdps, horizon, rows_per_batch

@@ -163,7 +163,7 @@ def partner_optimal_values(population: Population, spec: GameSpec, *, cache_dir=
             out.append(mdps.episode_totals(policy_probs(best.policy, mdps.num_actions), spec.horizon))
         return torch.cat(out)
 
-    return cached("partner_G_optimal", (spec.to_dict(), thetas, policies), compute, cache_dir,
+    return cached("partner_G_optimal", (spec.to_dict(), thetas, policies), compute, cache_dir=cache_dir,
                   expect=((len(thetas),), torch.float64))
 
 

@@ -94,8 +94,8 @@ class MoveTable:
     #: rows per alias build in :meth:`set_laws` (bounds its temporaries for huge banks)
     build_rows: int = 1 << 16
 
-    def __init__(self, probs: torch.Tensor | None, label: torch.Tensor, cell: torch.Tensor,
-                 next_row: torch.Tensor | None = None, *, num_rows: int | None = None):
+    def __init__(self, probs: torch.Tensor | None, label: torch.Tensor, cell: torch.Tensor, *,
+                 next_row: torch.Tensor | None = None, num_rows: int | None = None):
         R = probs.shape[0] if probs is not None else int(num_rows)
         M = probs.shape[1] if probs is not None else label.shape[-1]
         self.num_rows, self.width, self.device = R, M, label.device
@@ -218,7 +218,7 @@ def partner_move_table(policy: torch.Tensor | None, spec: GameSpec, *, num_types
     types = torch.arange(K, device=device)[None, :, None]
     label = torch.arange(NUM_ACTIONS, device=device).repeat_interleave(W)  # (A * W,)
     next_row = (cells * K + types).reshape(C * K, -1) if with_next else None
-    return MoveTable(law, label, cells.reshape(C * K, -1), next_row, num_rows=C * K)
+    return MoveTable(law, label, cells.reshape(C * K, -1), next_row=next_row, num_rows=C * K)
 
 
 def kernel_move_table(spec: GameSpec, device=None) -> MoveTable:
@@ -251,7 +251,7 @@ class PartnerSampler:
         self.moves = partner_move_table(policy, spec)
         self.num_types = policy.shape[0]
 
-    def sample(self, types: torch.Tensor, generator: torch.Generator | None = None,
+    def sample(self, types: torch.Tensor, generator: torch.Generator | None = None, *,
                start: int | torch.Tensor | None = None, horizon: int | None = None, dtype: torch.dtype = torch.long,
                uniforms: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """One episode per row of ``types`` (N,) (type indices): ``(x_cells, x_actions)``, (N, T).
@@ -312,4 +312,5 @@ def sample_partner_episode(policy: torch.Tensor, spec: GameSpec, generator: torc
     For many rows of few types, build a :class:`PartnerSampler` once instead.
     """
     sampler = PartnerSampler(policy, spec)
-    return sampler.sample(torch.arange(policy.shape[0], device=policy.device), generator, start, horizon, dtype)
+    return sampler.sample(torch.arange(policy.shape[0], device=policy.device), generator, start=start, horizon=horizon,
+                          dtype=dtype)

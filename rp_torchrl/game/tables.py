@@ -59,14 +59,14 @@ def best_responses(thetas: torch.Tensor, spec: GameSpec, chunk: int = 512, *, ca
     def compute() -> dict[str, torch.Tensor]:
         size = min(chunk, max(1, math.ceil(len(thetas) / _threads(threads))))
         parts = parallel_map(lambda lo: best_response(gathering_mdp(thetas[lo : lo + size], spec)),
-                             range(0, len(thetas), size), threads, progress)
+                             range(0, len(thetas), size), threads=threads, progress=progress)
         return {"policy": torch.cat([p.policy for p in parts]), "q": torch.cat([p.q for p in parts]),
                 "v": torch.cat([p.v for p in parts]), "iterations": torch.tensor(max(p.iterations for p in parts))}
 
     K, S, A = len(thetas), spec.num_states, 5
     expect = {"policy": ((K, S), torch.int64), "q": ((K, S, A), torch.float64), "v": ((K, S), torch.float64),
               "iterations": ((), torch.int64)}
-    out = cached("best_responses", (spec.to_dict(), thetas), compute, cache_dir, expect=expect)
+    out = cached("best_responses", (spec.to_dict(), thetas), compute, cache_dir=cache_dir, expect=expect)
     return BestResponse(out["policy"], out["q"], out["v"], int(out["iterations"]))
 
 
@@ -92,10 +92,11 @@ def value_table(policies: torch.Tensor, thetas: torch.Tensor, spec: GameSpec, me
             # ops); the values are the same whatever the chunking (elementwise arithmetic per type)
             columns = _columns_on_torch_threads(mdps, policies, spec, workers, progress)
         else:
-            columns = parallel_map(lambda p: _column(mdps, policies[p], measure, spec), range(P), threads, progress)
+            columns = parallel_map(lambda p: _column(mdps, policies[p], measure, spec), range(P), threads=threads,
+                                   progress=progress)
         return torch.stack(columns, 1) if P else torch.empty(K, 0, dtype=torch.float64)
 
-    return cached(f"{measure}_table", (spec.to_dict(), thetas, policies), compute, cache_dir,
+    return cached(f"{measure}_table", (spec.to_dict(), thetas, policies), compute, cache_dir=cache_dir,
                   expect=((K, P), torch.float64))
 
 
@@ -112,7 +113,8 @@ def optimal_values(thetas: torch.Tensor, spec: GameSpec, measure: str = "J", *, 
         mdps = gathering_mdp(thetas, spec)
         return mdps.episode_totals(policy_probs(optimal.policy, mdps.num_actions), spec.horizon)
 
-    return cached("G_optimal", (spec.to_dict(), thetas), compute, cache_dir, expect=((len(thetas),), torch.float64))
+    return cached("G_optimal", (spec.to_dict(), thetas), compute, cache_dir=cache_dir,
+                  expect=((len(thetas),), torch.float64))
 
 
 def regret_table(policies: torch.Tensor, thetas: torch.Tensor, spec: GameSpec, measure: str = "J", *,
@@ -206,7 +208,7 @@ def _report(progress: Progress | None, done: int, total: int) -> None:
             del _bars[(desc, total)]
 
 
-def parallel_map(fn: Callable, items, threads: int | None = None, progress: Progress | None = None) -> list:
+def parallel_map(fn: Callable, items, *, threads: int | None = None, progress: Progress | None = None) -> list:
     """``[fn(i) for i in items]`` on ``threads`` Python threads (default: torch's thread count).
 
     The work items are whole columns of small torch ops, which release the GIL; each worker runs
@@ -278,7 +280,7 @@ def regret_picks(policies: torch.Tensor, thetas: torch.Tensor, spec: GameSpec, *
         picks = _branch_and_bound(policies, thetas, spec, best, tuple(criteria), progress, gap_steps, threads)
         return torch.tensor([[p.index, p.worst, p.mean, p.evaluated] for p in picks.values()], dtype=torch.float64)
 
-    rows = cached("regret_picks", (spec.to_dict(), thetas, policies, tuple(criteria)), compute, cache_dir,
+    rows = cached("regret_picks", (spec.to_dict(), thetas, policies, tuple(criteria)), compute, cache_dir=cache_dir,
                   expect=((len(criteria), 4), torch.float64))
     return {c: RegretPick(int(r[0]), float(r[1]), float(r[2]), float(r[3])) for c, r in zip(criteria, rows)}
 
@@ -333,7 +335,7 @@ def _branch_and_bound(policies, thetas, spec, optimal, criteria, progress, gap_s
                 p, r = todo[i], rows[i]
                 return gap_bounds(mdps.select(r), policies[p], _rows(optimal, r), gap_steps[int(level[p])])
 
-            for i, (lo, hi) in enumerate(parallel_map(bounds, range(len(todo)), threads)):
+            for i, (lo, hi) in enumerate(parallel_map(bounds, range(len(todo)), threads=threads)):
                 p, r = todo[i], rows[i]
                 lower[r, p], upper[r, p] = torch.maximum(lower[r, p], lo), torch.minimum(upper[r, p], hi)
                 level[p] += 1
@@ -344,7 +346,7 @@ def _branch_and_bound(policies, thetas, spec, optimal, criteria, progress, gap_s
         p = int(members[scores(c, lower[:, members]).argmin()])
         exact[:, p] = j_star - torch.cat(parallel_map(lambda rows: _column(mdps.select(rows), policies[p], "J", spec),
                                                       torch.arange(K).chunk(max(1, threads or torch.get_num_threads())),
-                                                      threads))
+                                                      threads=threads))
         lower[:, p] = upper[:, p] = exact[:, p]
         solved += K
 
@@ -502,7 +504,7 @@ def entry_path(name: str, key: tuple, cache_dir: str | Path) -> Path:
     return Path(cache_dir) / f"{name}-{_digest(name, code_version(), *key)}.pt"
 
 
-def cached(name: str, key: tuple, compute: Callable[[], object], cache_dir: str | Path | None = None, *,
+def cached(name: str, key: tuple, compute: Callable[[], object], *, cache_dir: str | Path | None = None,
            expect=None):
     """``compute()`` once per (``name``, ``key``, :func:`code_version`), stored under
     ``cache_dir/name-<digest>.pt``; None disables the cache.

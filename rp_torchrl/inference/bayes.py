@@ -66,7 +66,7 @@ class BayesInference(TypeInference):
     episode in progress not yet taken into account (always zero with "step" updates).
     """
 
-    def __init__(self, spec: GameSpec | None = None, grid_step: float = 0.1, grid_points=None,
+    def __init__(self, spec: GameSpec | None = None, *, grid_step: float = 0.1, grid_points=None,
                  update_every: str = "episode", emit: str = "mean"):
         super().__init__(spec)
         if update_every not in UPDATE_MODES:

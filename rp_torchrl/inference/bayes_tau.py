@@ -43,7 +43,7 @@ from .bayes import EMIT_MODES, MAP_TIE_TOL, check_grid_points, partner_log_polic
 ROW_BLOCK_ELEMENTS = 1 << 22
 
 
-def tau_grid(taus=None, tau_min: float = 0.1, tau_max: float = 10.0, tau_count: int = 9) -> torch.Tensor:
+def tau_grid(taus=None, *, tau_min: float = 0.1, tau_max: float = 10.0, tau_count: int = 9) -> torch.Tensor:
     """The temperatures of the joint grid, (L,) float64: ``taus`` as given (distinct, finite, > 0), or
     ``tau_count`` values log-spaced from ``tau_min`` to ``tau_max`` (both included)."""
     if taus is not None:
@@ -99,7 +99,7 @@ class BayesTauInference(TypeInference):
         >>> estimates = module.infer(x_cells, x_actions)  # (N, E + 1, 2): the posterior mean of theta
     """
 
-    def __init__(self, spec: GameSpec | None = None, grid_step: float = 0.1, grid_points=None, taus=None,
+    def __init__(self, spec: GameSpec | None = None, *, grid_step: float = 0.1, grid_points=None, taus=None,
                  tau_min: float = 0.1, tau_max: float = 10.0, tau_count: int = 9, hazard: float = 0.0,
                  update_every: str = "episode", emit: str = "mean"):
         super().__init__(spec)
@@ -112,7 +112,7 @@ class BayesTauInference(TypeInference):
         self.update_every, self.emit, self.hazard = update_every, emit, float(hazard)
         grid = (theta_grid(grid_step, name="inference.grid_step") if grid_points is None
                 else check_grid_points(grid_points))
-        taus = tau_grid(taus, tau_min, tau_max, tau_count)
+        taus = tau_grid(taus, tau_min=tau_min, tau_max=tau_max, tau_count=tau_count)
         self.posterior_size, self.num_taus = grid.shape[0], len(taus)
         self.joint_size = self.posterior_size * self.num_taus
         self.register_buffer("grid", grid)  # (K, 2)

@@ -56,7 +56,7 @@ def partner_policy_distance(theta: torch.Tensor, theta_true: torch.Tensor, spec:
 
 @torch.no_grad()
 def simulate_inference(modules: dict[str, TypeInference], theta_true: torch.Tensor, episodes: int,
-                       spec: GameSpec, generator: torch.Generator | None = None,
+                       spec: GameSpec, *, generator: torch.Generator | None = None,
                        rows_per_chunk: int = 20_000,
                        progress: Callable[[int], None] | None = None) -> dict[str, torch.Tensor]:
     """Run each module on the same sampled episodes of x; estimates before every episode and after the last.

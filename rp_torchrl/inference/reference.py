@@ -54,7 +54,7 @@ def reference_bayes_step(module: BayesInference, log_lik: torch.Tensor, x_cells:
 
 @torch.no_grad()
 def reference_pass(modules: dict[str, MCEIRLInference | BayesInference], x_cells: torch.Tensor, x_actions: torch.Tensor,
-                   on_episode: Callable[[int], None] | None = None) -> dict[str, torch.Tensor]:
+                   *, on_episode: Callable[[int], None] | None = None) -> dict[str, torch.Tensor]:
     """Every module on the same episodes (N, E, T), one episode at a time (each module in turn, as the
     loop was first written): ``{name: (N, E + 1, 2)}``. ``on_episode(e)`` after episode e (1-based)."""
     N, E, _ = x_cells.shape

@@ -53,15 +53,15 @@ class FixedChoice:
     mean_regret: float  # mean over the types of its J-regret
 
 
-def j_regret_table(candidates: torch.Tensor, types: torch.Tensor, spec: GameSpec, cache_dir=None,
+def j_regret_table(candidates: torch.Tensor, types: torch.Tensor, spec: GameSpec, *, cache_dir=None,
                    progress=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Best responses of the candidates and the full ``regret[k, p] = J_k(pi*_k) - J_k(pi*_p)`` over the types."""
     cand = best_responses(candidates, spec, cache_dir=cache_dir).policy
     return cand, regret_table(cand, types, spec, "J", cache_dir=cache_dir, progress=progress)
 
 
-def fixed_candidate(criterion: str, spec: GameSpec | None = None, candidate_step: float = 0.1, type_step: float = 0.1,
-                    cache_dir=None, progress=None) -> FixedChoice:
+def fixed_candidate(criterion: str, spec: GameSpec | None = None, *, candidate_step: float = 0.1,
+                    type_step: float = 0.1, cache_dir=None, progress=None) -> FixedChoice:
     """FixedMM (``criterion="minimax"``: least worst-case regret) or FixedBest (``"mean"``: least
     mean regret), over the candidates Theta_candidate_step and the types Theta_type_step.
     Scores within 1e-9 of the best tie and the lowest grid index wins (docs/game.md). The pick is that
@@ -78,11 +78,11 @@ def fixed_candidate(criterion: str, spec: GameSpec | None = None, candidate_step
     return FixedChoice(pick.index, candidates[pick.index], solved.policy[pick.index], criterion, pick.worst, pick.mean)
 
 
-def fixed_policy(criterion: str, spec: GameSpec | None = None, candidate_step: float = 0.1, type_step: float = 0.1,
+def fixed_policy(criterion: str, spec: GameSpec | None = None, *, candidate_step: float = 0.1, type_step: float = 0.1,
                  cache_dir=None, **keys) -> PoolPolicy:
     """FixedMM / FixedBest as a policy: a one-point pool that ignores theta_t."""
     spec = spec if spec is not None else GameSpec()
-    choice = fixed_candidate(criterion, spec, candidate_step, type_step, cache_dir)
+    choice = fixed_candidate(criterion, spec, candidate_step=candidate_step, type_step=type_step, cache_dir=cache_dir)
     policy = PoolPolicy(choice.theta[None], choice.table[None], spec, **keys)
     policy.choice = choice
     return policy

@@ -52,7 +52,7 @@ def architecture(spec: GameSpec | None = None, hidden_sizes=HIDDEN_SIZES,
     }
 
 
-def make_q_network(spec: GameSpec | None = None, hidden_sizes=HIDDEN_SIZES, negative_slope: float = NEGATIVE_SLOPE,
+def make_q_network(spec: GameSpec | None = None, *, hidden_sizes=HIDDEN_SIZES, negative_slope: float = NEGATIVE_SLOPE,
                    device: torch.device | str | None = None) -> MLP:
     """The Q-network of docs/game.md: Linear layers 52 -> 64 -> 32 -> 16 -> 5, LeakyReLU(0.1) between, linear output."""
     arch = architecture(spec, hidden_sizes, negative_slope)
@@ -112,20 +112,20 @@ def q_values_from_cells(q_network: nn.Module, x_cell: torch.Tensor, y_cell: torc
     return h
 
 
-def action_spec(spec: GameSpec | None = None, device=None) -> Categorical:
-    """The unbatched action spec of agent y (5 actions), as QValueActor and EGreedyModule want it."""
+def action_spec(device=None) -> Categorical:
+    """The unbatched action spec of agent y (5 actions, on every grid), as QValueActor and EGreedyModule want it."""
     return Categorical(NUM_ACTIONS, shape=(), dtype=torch.long, device=device)
 
 
-def make_qvalue_actor(q_network: nn.Module, observation_key: str = "observation_aug", action_key: str = "action",
+def make_qvalue_actor(q_network: nn.Module, *, observation_key: str = "observation_aug", action_key: str = "action",
                       device=None) -> QValueActor:
     """Greedy actor: writes ``action_value`` (the network's output) and ``action`` = its argmax
     (the first maximal action, i.e. the lowest index among exact ties)."""
     return QValueActor(q_network, in_keys=[observation_key], spec=action_spec(device=device), action_key=action_key)
 
 
-def make_exploration_policy(actor: QValueActor, annealing_num_steps: int, eps_init: float = 1.0, eps_end: float = 0.01,
-                            action_key: str = "action", device=None) -> TensorDictSequential:
+def make_exploration_policy(actor: QValueActor, *, annealing_num_steps: int, eps_init: float = 1.0,
+                            eps_end: float = 0.01, action_key: str = "action", device=None) -> TensorDictSequential:
     """The actor followed by epsilon-greedy exploration; epsilon falls linearly from ``eps_init`` to
     ``eps_end`` over ``annealing_num_steps`` calls of ``policy[-1].step()``."""
     egreedy = EGreedyModule(action_spec(device=device), eps_init=float(eps_init), eps_end=float(eps_end),
@@ -142,7 +142,7 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
     argmax: the lowest action among exact ties) and ``chosen_action_value``.
     """
 
-    def __init__(self, q_network: nn.Module, spec: GameSpec | None = None, observation_key: str = "observation_aug",
+    def __init__(self, q_network: nn.Module, spec: GameSpec | None = None, *, observation_key: str = "observation_aug",
                  table_chunk: int | None = None, **keys):
         super().__init__(spec, **keys)
         arch = network_architecture(q_network)
@@ -259,7 +259,8 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
             check_game(ckpt["game"], spec)
         spec = spec if spec is not None else GameSpec(**ckpt["game"]) if "game" in ckpt else GameSpec()
         arch = ckpt["architecture"]
-        q_network = make_q_network(spec, arch["hidden_sizes"], arch["negative_slope"], device)
+        q_network = make_q_network(spec, hidden_sizes=arch["hidden_sizes"], negative_slope=arch["negative_slope"],
+                                   device=device)
         check_architecture(ckpt["architecture"], architecture(spec, ckpt["architecture"]["hidden_sizes"],
                                                               ckpt["architecture"]["negative_slope"]))
         q_network.load_state_dict(ckpt["q_network"])

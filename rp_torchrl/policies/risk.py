@@ -15,8 +15,8 @@ where ``regret[k, j] = G_{theta_k}(pi*_{theta_k}) - G_{theta_k}(pi_j)`` is exact
 total reward of one episode, docs/game.md) and computed once per (spec, grid, candidates), cached on
 disk. Scores within 1e-9 of the best tie and the lowest candidate index wins.
 
-The choice is made once per episode (``update="episode"``, the default) or at every step
-(``update="step"``, for a posterior that changes every step: ``BayesInference(update_every="step")``
+The choice is made once per episode (``update_every="episode"``, the default) or at every step
+(``update_every="step"``, for a posterior that changes every step: ``BayesInference(update_every="step")``
 in rollout mode). The exact evaluator holds theta_e and the posterior fixed per episode, where
 both give the same choice.
 """
@@ -111,7 +111,7 @@ def credible_set(posterior: torch.Tensor, level: float) -> torch.Tensor:
     return torch.zeros_like(in_set).scatter(-1, order, in_set)
 
 
-def credible_worst_regret(posterior: torch.Tensor, regret: torch.Tensor, level: float,
+def credible_worst_regret(posterior: torch.Tensor, regret: torch.Tensor, level: float, *,
                           block: int = MINIMAX_BLOCK) -> torch.Tensor:
     """``max_{k in C(p_n, level)} regret[k, j]`` for each row n and candidate j, (N, P).
 
@@ -137,7 +137,7 @@ def credible_worst_regret(posterior: torch.Tensor, regret: torch.Tensor, level: 
     return out
 
 
-def g_regret_table(grid: torch.Tensor, candidates: torch.Tensor, spec: GameSpec, cache_dir=None,
+def g_regret_table(grid: torch.Tensor, candidates: torch.Tensor, spec: GameSpec, *, cache_dir=None,
                    progress=None) -> torch.Tensor:
     """``regret[k, j] = G_{theta_k}(pi*_{theta_k}) - G_{theta_k}(candidates[j])``, (K, P), exact.
 
@@ -149,9 +149,12 @@ def g_regret_table(grid: torch.Tensor, candidates: torch.Tensor, spec: GameSpec,
 
 
 # ---------------------------------------------------------------- the policy
-class RiskPoolPolicy(TypeConditionedPolicy):
+class PosteriorPoolPolicy(TypeConditionedPolicy):
     """Plays the candidate of least posterior-expected regret (``rule="risk"``) or of least worst
     regret over the posterior's credible set of mass ``level`` (``rule="minimax"``).
+
+    :class:`RiskPoolPolicy` and :class:`MinimaxPoolPolicy` are this class with the rule's default
+    set to ``"risk"`` / ``"minimax"``.
 
     Args:
         grid: (K, 2) the posterior's grid points (those of the inference module).
@@ -160,7 +163,7 @@ class RiskPoolPolicy(TypeConditionedPolicy):
         regret: (K, P) ``regret[k, j]``, see :func:`g_regret_table`.
         rule: "risk" or "minimax" (default: the class's ``default_rule``).
         level: mass of the credible set (minimax), in (0, 1].
-        update: "episode" (choose at each episode's first step and hold) or "step".
+        update_every: "episode" (choose at each episode's first step and hold) or "step".
         posterior_key: where the posterior is read from.
 
     In a rollout the first step of an episode is the one whose ``x_action`` is -1 (GatheringEnv
@@ -170,14 +173,14 @@ class RiskPoolPolicy(TypeConditionedPolicy):
     default_rule = "risk"
 
     def __init__(self, grid: torch.Tensor, candidate_points: torch.Tensor, candidate_tables: torch.Tensor,
-                 regret: torch.Tensor, spec: GameSpec | None = None, rule: str | None = None, level: float = 0.99,
-                 update: str = "episode", posterior_key: str = "theta_posterior", **keys):
+                 regret: torch.Tensor, *, spec: GameSpec | None = None, rule: str | None = None, level: float = 0.99,
+                 update_every: str = "episode", posterior_key: str = "theta_posterior", **keys):
         super().__init__(spec, **keys)
         rule = self.default_rule if rule is None else rule
         if rule not in RULES:
             raise ValueError(f"algo.rule must be one of {RULES}; got {rule!r}")
-        if update not in POLICY_UPDATES:
-            raise ValueError(f"algo.update must be one of {POLICY_UPDATES}; got {update!r}")
+        if update_every not in POLICY_UPDATES:
+            raise ValueError(f"algo.update_every must be one of {POLICY_UPDATES}; got {update_every!r}")
         grid = check_theta(torch.as_tensor(grid, dtype=torch.float64), "grid").reshape(-1, 2)
         points = check_theta(torch.as_tensor(candidate_points, dtype=torch.float64), "candidate points").reshape(-1, 2)
         K, P, S = len(grid), len(points), self.spec.num_states
@@ -189,7 +192,7 @@ class RiskPoolPolicy(TypeConditionedPolicy):
                              f"got {tuple(regret.shape)}")
         if not torch.isfinite(regret).all():
             raise ValueError("regret must be finite")
-        self.rule, self.level, self.update = rule, check_level(level), update
+        self.rule, self.level, self.update_every = rule, check_level(level), update_every
         self.posterior_key = posterior_key
         self.posterior_size = K
         self.in_keys = ["x_cell", "y_cell", "x_action", posterior_key]
@@ -200,9 +203,9 @@ class RiskPoolPolicy(TypeConditionedPolicy):
         self._held: torch.Tensor | None = None  # the choice held through the current episode, per env row
 
     @classmethod
-    def from_grids(cls, grid_step: float | None = None, grid_points=None, eps: float = 0.25,
-                   spec: GameSpec | None = None, rule: str | None = None, level: float = 0.99, update: str = "episode",
-                   cache_dir=None, inference=None, **keys) -> "RiskPoolPolicy":
+    def from_grids(cls, *, grid_step: float | None = None, grid_points=None, eps: float = 0.25,
+                   spec: GameSpec | None = None, rule: str | None = None, level: float = 0.99,
+                   update_every: str = "episode", cache_dir=None, inference=None, **keys) -> "PosteriorPoolPolicy":
         """Candidates: the best responses of Theta_eps (eps = 0.1: all those of Theta_0.1). Posterior
         grid: the grid of ``inference`` where given, else ``grid_points``, else Theta_grid_step,
         else Theta_0.1 (BayesInference's default); ``grid_points`` / ``grid_step`` given together
@@ -224,12 +227,13 @@ class RiskPoolPolicy(TypeConditionedPolicy):
             grid = theta_grid(DEFAULT_GRID_STEP)
         points = theta_grid(eps)
         tables = best_responses(points, spec, cache_dir=cache_dir).policy
-        regret = g_regret_table(grid, tables, spec, cache_dir)
-        return cls(grid, points, tables, regret, spec, rule=rule, level=level, update=update, **keys)
+        regret = g_regret_table(grid, tables, spec, cache_dir=cache_dir)
+        return cls(grid, points, tables, regret, spec=spec, rule=rule, level=level, update_every=update_every, **keys)
 
     def extra_repr(self) -> str:
         level = f", level={self.level}" if self.rule == "minimax" else ""
-        return f"rule={self.rule!r}{level}, update={self.update!r}, K={len(self.grid)}, P={len(self.points)}"
+        return (f"rule={self.rule!r}{level}, update_every={self.update_every!r}, K={len(self.grid)}, "
+                f"P={len(self.points)}")
 
     # --- checks --------------------------------------------------------------
     def check_inference(self, inference) -> None:
@@ -286,7 +290,7 @@ class RiskPoolPolicy(TypeConditionedPolicy):
     def _choice(self, tensordict: TensorDictBase, posterior: torch.Tensor, n: int) -> torch.Tensor:
         """The candidate of each row now: chosen afresh every step ("step"), or at an episode's
         first step and then held ("episode")."""
-        if self.update == "step":
+        if self.update_every == "step":
             return self.pick(posterior)
         x_action = tensordict.get("x_action", None)
         fresh = (torch.ones(n, dtype=torch.bool, device=posterior.device) if x_action is None
@@ -321,8 +325,15 @@ def check_same_grid(grid: torch.Tensor, inference_grid: torch.Tensor, tol: float
                          "same size, other points or order): build the policy on the inference grid")
 
 
-class MinimaxPoolPolicy(RiskPoolPolicy):
-    """:class:`RiskPoolPolicy` whose rule is ``"minimax"``: the candidate of least worst regret
+class RiskPoolPolicy(PosteriorPoolPolicy):
+    """:class:`PosteriorPoolPolicy` whose rule is ``"risk"``: the candidate of least posterior-expected
+    regret."""
+
+    default_rule = "risk"
+
+
+class MinimaxPoolPolicy(PosteriorPoolPolicy):
+    """:class:`PosteriorPoolPolicy` whose rule is ``"minimax"``: the candidate of least worst regret
     over the posterior's credible set of mass ``level``."""
 
     default_rule = "minimax"

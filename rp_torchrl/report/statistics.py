@@ -111,7 +111,7 @@ def bootstrap_run_means(per_run: np.ndarray, statistic: Callable[[np.ndarray], n
     return point, np.asarray(result.confidence_interval.low), np.asarray(result.confidence_interval.high)
 
 
-def bootstrap_over_runs(blocks: np.ndarray, n_resamples: int = DEFAULT_RESAMPLES, seed: int = 0,
+def bootstrap_over_runs(blocks: np.ndarray, *, n_resamples: int = DEFAULT_RESAMPLES, seed: int = 0,
                         confidence: float = DEFAULT_CONFIDENCE) -> list[dict[str, Estimate]]:
     """For each block of per-run values (G, K, R): the run-mean, reduced over the K types by each of
     REDUCTIONS, with percentile bootstrap intervals; the R runs are resampled jointly for all types and

@@ -44,6 +44,8 @@ from ..policies.dqn import (CHECKPOINT_FORMAT, AdaptDQNPolicy, architecture, che
                   load_checkpoint_file, make_exploration_policy, make_q_network, make_qvalue_actor)
 
 TRAINING_TARGETS = ("qstar", "td")
+# config keys of checkpoints written before a rename -> their names now
+RENAMED_CONFIG_KEYS = {"eps_init": "exploration_init", "eps_end": "exploration_end"}
 
 log = logging.getLogger("rp_torchrl")
 
@@ -203,8 +205,8 @@ class AdaptDQNTrainer:
     steps (``num_envs`` instances advance ``steps_per_batch`` steps each). After each batch,
     ``updates_per_batch`` Adam steps on minibatches of ``minibatch_size`` (qstar: drawn from the
     batch just collected; td: from the replay buffer). The learning rate follows a cosine from ``lr``
-    (the first batch) to ``lr_final`` (the last); epsilon falls linearly from ``eps_init`` to
-    ``eps_end`` over the same batches.
+    (the first batch) to ``lr_final`` (the last); epsilon falls linearly from ``exploration_init`` to
+    ``exploration_end`` over the same batches.
 
     Training runs in *segments* of whole episodes: every instance starts its episodes together and
     each lasts ``horizon`` steps, so after ``segment_batches`` batches (lcm(horizon, steps_per_batch) /
@@ -246,8 +248,8 @@ class AdaptDQNTrainer:
         minibatch_size: int = 1024,
         lr: float = 1e-2,
         lr_final: float = 1e-5,
-        eps_init: float = 1.0,
-        eps_end: float = 0.01,
+        exploration_init: float = 1.0,
+        exploration_end: float = 0.01,
         train_grid_step: float = 0.25,
         target_scale: float | None = None,
         replay_size: int = 1_000_000,
@@ -273,8 +275,8 @@ class AdaptDQNTrainer:
                             ("replay_size", replay_size), ("log_every", log_every)):
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"algo.train.{name} must be an integer >= 1; got {value!r}")
-        for name, value in (("lr", lr), ("lr_final", lr_final), ("eps_init", eps_init), ("eps_end", eps_end),
-                            ("target_update_tau", target_update_tau)):
+        for name, value in (("lr", lr), ("lr_final", lr_final), ("exploration_init", exploration_init),
+                            ("exploration_end", exploration_end), ("target_update_tau", target_update_tau)):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"algo.train.{name} must be a finite number; got {value!r}")
         if target_scale is not None and (isinstance(target_scale, bool) or not isinstance(target_scale, (int, float))
@@ -285,9 +287,9 @@ class AdaptDQNTrainer:
         if num_threads is not None and (not isinstance(num_threads, int) or isinstance(num_threads, bool)
                                         or num_threads < 1):
             raise ValueError(f"algo.train.num_threads must be null or an integer >= 1; got {num_threads!r}")
-        if not (0.0 <= eps_end <= eps_init <= 1.0):
-            raise ValueError("epsilon must fall: need 0 <= algo.train.eps_end <= algo.train.eps_init <= 1; "
-                             f"got {eps_init!r} -> {eps_end!r}")
+        if not (0.0 <= exploration_end <= exploration_init <= 1.0):
+            raise ValueError("epsilon must fall: need 0 <= algo.train.exploration_end <= algo.train.exploration_init "
+                             f"<= 1; got {exploration_init!r} -> {exploration_end!r}")
         if not (lr > 0 and 0 <= lr_final <= lr):
             raise ValueError(f"need algo.train.lr a number > 0 and 0 <= algo.train.lr_final <= lr; got lr={lr!r}, "
                              f"lr_final={lr_final!r}")
@@ -313,7 +315,7 @@ class AdaptDQNTrainer:
         self.stop = stop
         self.updates_per_batch, self.minibatch_size = updates_per_batch, minibatch_size
         self.lr, self.lr_final = float(lr), float(lr_final)
-        self.eps_init, self.eps_end = float(eps_init), float(eps_end)
+        self.exploration_init, self.exploration_end = float(exploration_init), float(exploration_end)
         self.train_grid_step = train_grid_step
         self.target_scale = float(target_scale) if target_scale is not None else 1.0 - self.spec.gamma
         self.replay_size, self.target_update_tau = replay_size, float(target_update_tau)
@@ -344,15 +346,16 @@ class AdaptDQNTrainer:
             "target": self.target, "total_frames": self.total_frames, "num_envs": self.num_envs,
             "steps_per_batch": self.steps_per_batch, "updates_per_batch": self.updates_per_batch,
             "minibatch_size": self.minibatch_size, "lr": self.lr, "lr_final": self.lr_final,
-            "eps_init": self.eps_init, "eps_end": self.eps_end, "train_grid_step": self.train_grid_step,
+            "exploration_init": self.exploration_init, "exploration_end": self.exploration_end,
+            "train_grid_step": self.train_grid_step,
             "target_scale": self.target_scale, "replay_size": self.replay_size,
             "target_update_tau": self.target_update_tau, "seed": self.seed,
         }
 
     def epsilon(self, step: int) -> float:
-        """Epsilon of batch ``step``: linear from eps_init (the first batch) to eps_end (the last)."""
+        """Epsilon of batch ``step``: linear from exploration_init (the first batch) to exploration_end (the last)."""
         frac = min(1.0, step / max(1, self.num_batches - 1))
-        return self.eps_init + frac * (self.eps_end - self.eps_init)
+        return self.exploration_init + frac * (self.exploration_end - self.exploration_init)
 
     def segment_seed(self, segment: int, stream: str) -> int:
         """The seed of one random stream (``"env"`` or ``"train"``) of one segment: a function of
@@ -390,7 +393,8 @@ class AdaptDQNTrainer:
             raise ValueError(f"a checkpoint at batch {self.step} is not at the end of a segment of "
                              f"{self.segment_batches} batches: it cannot be resumed exactly")
         exploration = make_exploration_policy(self.actor, annealing_num_steps=max(1, self.num_batches - 1),
-                                              eps_init=self.eps_init, eps_end=self.eps_end, device=self.device)
+                                              eps_init=self.exploration_init, eps_end=self.exploration_end,
+                                              device=self.device)
         update = self._regression_update() if self.target == "qstar" else self._td_update()
         while self.step < self.num_batches:
             self._train_segment(self.step // self.segment_batches, exploration, update)
@@ -525,7 +529,10 @@ class AdaptDQNTrainer:
         check_architecture(ckpt["architecture"], architecture(self.spec))
         if "game" in ckpt:
             check_game(ckpt["game"], self.spec)
-        saved, ours = ckpt.get("config", {}), self.config()
+        saved, ours = dict(ckpt.get("config", {})), self.config()
+        for old, new in RENAMED_CONFIG_KEYS.items():
+            if old in saved and new not in saved:
+                saved[new] = saved.pop(old)
         differ = [f"{'seed' if k == 'seed' else 'algo.train.' + k}: {saved.get(k)!r} in the checkpoint, "
                   f"{ours[k]!r} here"
                   for k in ours if saved.get(k) != ours[k]]
