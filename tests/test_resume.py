@@ -142,3 +142,79 @@ def test_a_sweep_whose_worker_was_killed_finishes_with_resume(tmp_path):
     assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-2000:]
     assert all((job / "results.npz").is_file() for job in jobs)
     assert "resuming" in again.stdout + again.stderr
+
+
+# ------------------------------------------------------------------ the inference pass, stopped and resumed
+def _stop_after(calls: int):
+    """A stop request that arrives at the ``calls``-th poll (as a SIGTERM would, between two draws)."""
+    polls = [0]
+
+    def stop():
+        polls[0] += 1
+        return signal.SIGTERM if polls[0] >= calls else None
+
+    return stop
+
+
+@pytest.mark.parametrize("reads_posterior", [True, False], ids=["posterior policy", "theta policy (cached pass)"])
+def test_a_test_phase_stopped_in_its_inference_pass_resumes_to_identical_results(tmp_path, reads_posterior, caplog):
+    """The exact mode stopped between two draws of its inference pass (the modules' states, the random
+    streams' states and the totals so far saved), then resumed from that state, gives the uninterrupted
+    run's totals and estimates bit for bit: for a policy that reads the posterior (the pass and the
+    scoring together) and for one that reads theta only (the pass computed before the scoring, cached)."""
+    from rp_torchrl.evaluation import EvalConfig, run_protocol
+    from rp_torchrl.game import GameSpec
+    from rp_torchrl.inference import BayesInference
+    from rp_torchrl.policies import PoolPolicy, PosteriorPoolPolicy
+    from rp_torchrl.stop import Interrupted
+
+    spec = GameSpec()
+    inference = BayesInference(spec, grid_step=1.0)
+    policy = (PosteriorPoolPolicy.from_grids(grid_step=1.0, eps=1.0, spec=spec, cache_dir=tmp_path / "cache")
+              if reads_posterior else PoolPolicy.from_grid(1.0, spec))
+    cfg = EvalConfig(type_step=1.0, runs=2, episodes=12, checkpoint_every=4)
+    args = dict(seed=5, sample_rows=36, cache_dir=tmp_path / ("cache" if not reads_posterior else "none"))
+    if reads_posterior:
+        args["cache_dir"] = None  # the posterior path: pass and scoring together
+    whole = run_protocol(policy, inference, spec, cfg, **args)
+    state = tmp_path / "test_phase.pt"
+    if not reads_posterior:  # a fresh cache, so the pass is computed (and stopped) again
+        args["cache_dir"] = tmp_path / "cache2"
+    with pytest.raises(Interrupted, match=r"SIGTERM in the test phase \((scoring|inference pass)\) after episode 6"):
+        run_protocol(policy, inference, spec, cfg, **args, checkpoint_file=state, stop=_stop_after(3))
+    assert state.is_file()
+    with caplog.at_level("INFO", logger="rp_torchrl"):
+        resumed = run_protocol(policy, inference, spec, cfg, **args, checkpoint_file=state, resume=True)
+    assert "resuming the inference pass after episode 6" in caplog.text  # continued, not started again
+    assert torch.equal(whole.totals, resumed.totals) and torch.equal(whole.thetas, resumed.thetas)
+    assert not state.exists()
+
+
+@pytest.mark.parametrize("partner", ["model", "switching"])
+def test_a_rollout_stopped_between_episodes_resumes_to_identical_results(tmp_path, partner, caplog):
+    """The rollout mode stopped between two episodes (the env's state and generator, the transform's
+    estimates and the tensordict saved), then resumed, gives the uninterrupted rollout's totals and
+    estimates bit for bit, for the model's x and for one that switches type within the run."""
+    from rp_torchrl.evaluation import EvalConfig, run_protocol
+    from rp_torchrl.game import GameSpec
+    from rp_torchrl.game.partners import SwitchingPartner
+    from rp_torchrl.inference import MCEIRLInference
+    from rp_torchrl.policies import PoolPolicy
+    from rp_torchrl.stop import Interrupted
+
+    spec = GameSpec(horizon=40)
+    who = None if partner == "model" else SwitchingPartner(switch_episode=3, seed=1)
+    policy, cfg = PoolPolicy.from_grid(1.0, spec), EvalConfig(type_step=1.0, runs=2, episodes=6, mode="rollout",
+                                                              checkpoint_every=2)
+    args = dict(seed=3, partner=who)
+    whole = run_protocol(policy, MCEIRLInference(spec, eta=0.05), spec, cfg, **args)
+    state = tmp_path / "test_phase.pt"
+    with pytest.raises(Interrupted, match=r"SIGTERM in the test phase \(rollout\) after episode 4 of 6"):
+        run_protocol(policy, MCEIRLInference(spec, eta=0.05), spec, cfg, **args, checkpoint_file=state,
+                     stop=_stop_after(5))
+    with caplog.at_level("INFO", logger="rp_torchrl"):
+        resumed = run_protocol(policy, MCEIRLInference(spec, eta=0.05), spec, cfg, **args, checkpoint_file=state,
+                               resume=True)
+    assert "resuming the rollout after episode 4" in caplog.text
+    assert torch.equal(whole.totals, resumed.totals) and torch.equal(whole.thetas, resumed.thetas)
+    assert not state.exists()

@@ -332,9 +332,40 @@ class GatheringEnv(EnvBase):
         tensordict.set("action", action)
         return tensordict
 
+    # ----------------------------------------------------------------- resuming a rollout
+    def snapshot(self) -> dict:
+        """The env as it is (per-instance state, the partners' move tables, the generator's state), as plain
+        tensors: :meth:`restore` on an env built with the same arguments continues from here exactly."""
+        return {"env": _tensor_attributes(self), "x_moves": _tensor_attributes(self._x_moves),
+                "rng": self._rng.get_state()}
+
+    def restore(self, snapshot: dict) -> None:
+        """Continue from a :meth:`snapshot` (of an env built with the same arguments)."""
+        for obj, saved in ((self, snapshot["env"]), (self._x_moves, snapshot["x_moves"])):
+            for name, value in saved.items():
+                current = getattr(obj, name)
+                if isinstance(current, dict):
+                    setattr(obj, name, {k: v.to(self.device) for k, v in value.items()})
+                else:
+                    setattr(obj, name, value.to(self.device))
+        self._x_moves._cache.clear()  # tables converted from the replaced ones
+        self._rng.set_state(snapshot["rng"])
+
     def _set_seed(self, seed: int | None) -> None:
         self._rng = torch.Generator(device=self.device)
         if seed is None:
             self._rng.seed()
         else:
             self._rng.manual_seed(int(seed))
+
+
+def _tensor_attributes(obj) -> dict:
+    """``obj``'s tensor attributes and its dicts of tensors (string keys), cloned."""
+    out = {}
+    for name, value in vars(obj).items():
+        if isinstance(value, torch.Tensor):
+            out[name] = value.clone()
+        elif isinstance(value, dict) and value and all(isinstance(k, str) and isinstance(v, torch.Tensor)
+                                                       for k, v in value.items()):
+            out[name] = {k: v.clone() for k, v in value.items()}
+    return out

@@ -16,7 +16,7 @@ reset brought a new partner (the env's ``new_partner`` flag).
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import Transform
 
@@ -39,6 +39,16 @@ class ThetaTransform(Transform):
     def state(self):
         """The inference state (a TensorDict with the env's batch size), for inspection."""
         return self._state
+
+    def snapshot(self) -> dict:
+        """The inference state and the step counters, as plain tensors (for :meth:`restore`)."""
+        return {"state": self._state.clone().to_dict(), "batch": list(self._state.batch_size), "t": self._t.clone()}
+
+    def restore(self, snapshot: dict) -> None:
+        """Continue from a :meth:`snapshot`: the estimates a resumed rollout starts from."""
+        device = self._t.device if self._t is not None else None
+        self._state = TensorDict(snapshot["state"], batch_size=snapshot["batch"], device=device)
+        self._t = snapshot["t"].to(device) if device is not None else snapshot["t"]
 
     # ------------------------------------------------------------ writing
     def _write(self, td: TensorDictBase) -> TensorDictBase:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +34,7 @@ from ..game.partners import (PartnerModel, Population, SoftBellmanPartner, partn
 from ..game.spec import GameSpec, grid_points_per_side, theta_grid
 from ..game.tables import cached, optimal_values, value_table
 from ..inference.base import TypeInference
+from ..inference.run import PassState
 from ..inference.run import inference_pass as run_inference_pass
 from ..inference.run import population_episodes
 from ..policies.base import TypeConditionedPolicy
@@ -78,6 +80,7 @@ class EvalConfig:
                 raise ValueError(f"eval.{name} must be an integer >= 1; got {value!r}")
         if self.mode not in MODES:
             raise ValueError(f"eval.mode must be one of {MODES}; got {self.mode!r}")
+        self._check_memory()
         self.scored = scored_episodes(self.score_episodes, self.episodes)
         if self.mode == "rollout" and self.shard_count > 1:
             raise ValueError(f"eval.shard needs eval.mode=exact (a rollout's env draws for its whole batch at once, "
@@ -85,6 +88,29 @@ class EvalConfig:
         if self.mode == "rollout" and len(self.scored) < self.episodes:
             raise ValueError("eval.score_episodes must be 'all' with eval.mode=rollout (a rollout samples every "
                              f"episode's reward anyway); got {self.score_episodes!r}")
+
+    def _check_memory(self) -> None:
+        """Refuse a protocol whose per-episode arrays alone would not fit in this machine's memory."""
+        rows = len(theta_grid(self.type_step)) * self.runs // self.shard_count
+        need = rows * self.episodes * BYTES_PER_PARTNER_EPISODE
+        have = physical_memory()
+        if have is not None and need > have:
+            raise ValueError(f"eval.runs x eval.episodes x the test types of eval.type_step ({rows} partners x "
+                             f"{self.episodes} episodes) need {need / 2**30:.0f} GiB for the results alone, more than "
+                             f"this machine's {have / 2**30:.0f} GiB: lower eval.runs or eval.episodes, or split the "
+                             "types over jobs with eval.shard")
+
+
+# totals (float64), estimates (2 x float64) and the inference pass's stored estimates, per (partner, episode)
+BYTES_PER_PARTNER_EPISODE = 8 + 16 + 16
+
+
+def physical_memory() -> int | None:
+    """This machine's physical memory in bytes (None where the OS does not say)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        return None
 
 
 SCORE_EPISODES = ("all", "log")
@@ -156,7 +182,8 @@ def _episodes_per_draw(episodes: int, rows: int, sample_rows: int) -> int:
 def _inference_pass(inference: TypeInference, spec: GameSpec, *, partner_policy: Population | torch.Tensor,
                     types: torch.Tensor, type_keys: torch.Tensor, runs: int, episodes: int, seed: int, sample_rows: int,
                     on_episode: Callable[[int, TensorDict], None] | None = None, with_posterior: bool = False,
-                    store: bool = False) -> torch.Tensor | None:
+                    store: bool = False, on_boundary: Callable[[PassState], None] | None = None,
+                    resume: PassState | None = None) -> torch.Tensor | None:
     """The test phase seen from the inference module (:func:`~rp_torchrl.inference.run.inference_pass`):
     ``runs`` fresh partners per type (row ``k * runs + r``), then per episode ``on_episode(e, inferred)``
     with what the module emits at the episode's start, then x's sampled episode (x ignores y) and the
@@ -165,7 +192,8 @@ def _inference_pass(inference: TypeInference, spec: GameSpec, *, partner_policy:
     per type), ``type_keys`` (K,) each type's index in the protocol's grid: x's moves and any per-partner
     draw come from streams keyed by it
     (:mod:`rp_torchrl.game.streams`), so a shard of the types gives exactly the whole run's rows.
-    With ``store``, returns the estimates (N, E, 2) used in each episode."""
+    With ``store``, returns the estimates (N, E, 2) used in each episode. ``on_boundary`` and ``resume``:
+    the pass's state between draws, to checkpoint and to continue from."""
     device, K = types.device, len(types)
     N = K * runs
     type_idx = torch.arange(K, device=device).repeat_interleave(runs)
@@ -179,7 +207,7 @@ def _inference_pass(inference: TypeInference, spec: GameSpec, *, partner_policy:
     out = run_inference_pass({"x": inference}, rows=N, episodes=episodes, draw=draw,
                              per_draw=_episodes_per_draw(episodes, N, sample_rows), true_theta=types[type_idx],
                              partner_keys=partner_keys, device=device, on_episode=callback,
-                             with_posterior=with_posterior, store=store)
+                             with_posterior=with_posterior, store=store, on_boundary=on_boundary, resume=resume)
     return out["x"][:, :episodes] if store else None
 
 
@@ -207,11 +235,12 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
     x really is (a :class:`~rp_torchrl.game.partners.PartnerModel`, docs/partners.md; None: docs/game.md's x,
     the model the inference assumes); the regret is measured against the best response to x's true table.
 
-    Resuming: there the scoring keeps its state in ``checkpoint_file`` every ``cfg.checkpoint_every``
-    episodes and at a signal (``stop``, a :class:`~rp_torchrl.stop.StopRequest`); with ``resume`` it
-    continues from that file, to the totals of an uninterrupted run. Elsewhere (the posterior-reading
-    policies, no cache, rollouts, the inference pass itself) a signal stops at once and a resumed run
-    starts that part again.
+    Resuming: the test phase keeps its state in ``checkpoint_file`` every ``cfg.checkpoint_every``
+    episodes and at a signal (``stop``, a :class:`~rp_torchrl.stop.StopRequest`, polled where the state is
+    whole: between two scored episodes, between two draws of the inference pass, between two episodes of
+    a rollout): the totals so far, the inference pass's module and random-stream states, or the rollout's
+    env, transform and tensordict. With ``resume`` it continues from that file, to the results of an
+    uninterrupted run.
     """
     check_compatible(cfg.mode, inference)
     start = time.perf_counter()
@@ -284,32 +313,58 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
             last.update(theta=theta_e, G=G, mdp=mdp_e)
             curves(totals, thetas, e)
 
+        key = _inference_key(inference, spec, types, R, E, seed, STREAMS, device) + population.key  # x's model too
+        state = None if checkpoint_file is None else _ScoringState(
+            checkpoint_file, fingerprint=_scoring_fingerprint(key, policy, cfg))
+
+        def checkpointed(where: str) -> Callable[[PassState], None]:
+            """The pass's hook between draws: save every cfg.checkpoint_every episodes and at a signal (then stop)."""
+            due = [cfg.checkpoint_every]
+
+            def on_boundary(pass_state: PassState) -> None:
+                signum = stop() if stop is not None else None
+                if state is not None and (signum is not None or pass_state.episode >= due[0]):
+                    state.save(pass_state.episode if where == "scoring" else 0, totals, thetas, last,
+                               pass_state=pass_state)
+                    due[0] = (pass_state.episode // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+                if signum is not None:
+                    kept = f"; {checkpoint_file} holds its state" if state is not None else ""
+                    raise Interrupted(signum, f"in the test phase ({where}) after episode {pass_state.episode} "
+                                              f"of {E}{kept}")
+            return on_boundary
+
         if reads_posterior or cache_dir is None:
             progress = bar(E, "test phase (exact)")
+            # the pass and the scoring go together here: one state holds both
+            resumed = state.restore_pass(totals, thetas, last) if state is not None and resume else None
+            if progress is not None and resumed is not None:
+                progress.update(resumed.episode)
 
             def on_episode(e, inferred):
-                _stop_now(stop, "during the test phase (it starts again on resume)")
                 score(e, inferred)
                 if progress is not None:
                     progress.update(1)
 
-            _inference_pass(inference, spec, **pass_args, on_episode=on_episode, with_posterior=reads_posterior)
+            _inference_pass(inference, spec, **pass_args, on_episode=on_episode, with_posterior=reads_posterior,
+                            on_boundary=checkpointed("scoring"), resume=resumed)
+            if state is not None:
+                state.remove()
         else:
             def compute():
                 progress = bar(E, "test phase: inference (exact)")
+                resumed = state.restore_pass(None, None, None) if state is not None and resume else None
+                if progress is not None and resumed is not None:
+                    progress.update(resumed.episode)
 
                 def tick(e, inferred):
-                    _stop_now(stop, "during the test phase's inference pass (it starts again on resume)")
                     if progress is not None:
                         progress.update(1)
 
-                return _inference_pass(inference, spec, **pass_args, on_episode=tick, store=True).cpu()
+                return _inference_pass(inference, spec, **pass_args, on_episode=tick, store=True,
+                                       on_boundary=checkpointed("inference pass"), resume=resumed).cpu()
 
-            key = _inference_key(inference, spec, types, R, E, seed, STREAMS, device) + population.key  # x's model too
             inferred_thetas = cached("inference_pass", key, compute, cache_dir=cache_dir).to(device)
             progress = bar(E, "test phase: returns (exact)")
-            state = None if checkpoint_file is None else _ScoringState(
-                checkpoint_file, fingerprint=_scoring_fingerprint(key, policy, cfg))
             first = state.restore(totals, thetas, last) if state is not None and resume else 0
             if progress is not None and first:
                 progress.update(first)
@@ -331,8 +386,25 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
                                           partner=None if population.is_model else population),
                              ThetaTransform(inference))
         td = env.reset()
-        for e in range(E):
-            _stop_now(stop, "during the test phase (it starts again on resume)")
+        key = _inference_key(inference, spec, types, R, E, seed, STREAMS, device) + population.key + ("rollout",)
+        state = None if checkpoint_file is None else _ScoringState(
+            checkpoint_file, fingerprint=_scoring_fingerprint(key, policy, cfg))
+        first = 0
+        if state is not None and resume:
+            first, td = state.restore_rollout(env, td, totals, thetas)
+            if progress is not None and first:
+                progress.update(first)
+        for e in range(first, E):
+            # between two episodes every instance has just been reset: the env, the transform's estimates
+            # and the tensordict hold the whole state
+            signum = stop() if stop is not None else None
+            if state is not None and e > first and (signum is not None or e % cfg.checkpoint_every == 0):
+                state.save(e, totals, thetas, {}, rollout={"env": env.base_env.snapshot(),
+                                                           "transform": env.transform.snapshot(),
+                                                           "td": td.to_dict()})
+            if signum is not None:
+                kept = f"; {checkpoint_file} holds its state" if state is not None else ""
+                raise Interrupted(signum, f"in the test phase (rollout) after episode {e} of {E}{kept}")
             thetas[:, e] = td["theta_t"].to(torch.float64)
             total = torch.zeros(N, dtype=torch.float64, device=device)
             for _ in range(T):
@@ -344,19 +416,14 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
             curves(totals, thetas, e)
             if progress is not None:
                 progress.update(1)
+        if state is not None:
+            state.remove()
 
     return ProtocolResults(types=types.cpu(), totals=totals.reshape(K, R, E).cpu(),
                            thetas=thetas.reshape(K, R, E, 2).cpu(), optimal=optimal_G.cpu(), mode=cfg.mode,
                            wall_time=time.perf_counter() - start,
                            type_index=type_keys.cpu(), grid_size=len(grid), shard=cfg.shard,
                            truth=None if truth is None else truth.reshape(K, R, E, 2).cpu())
-
-
-def _stop_now(stop: Callable[[], int | None] | None, where: str) -> None:
-    """Raise Interrupted if a signal arrived (for the parts with nothing to save)."""
-    signum = stop() if stop is not None else None
-    if signum is not None:
-        raise Interrupted(signum, where)
 
 
 def _scoring_fingerprint(inference_key: tuple, policy: TypeConditionedPolicy, cfg: EvalConfig) -> str:
@@ -378,10 +445,16 @@ class _ScoringState:
     def __init__(self, path: str | Path, *, fingerprint: str):
         self.path, self.fingerprint = Path(path), fingerprint
 
-    def save(self, episodes_done: int, totals: torch.Tensor, thetas: torch.Tensor, last: dict) -> None:
+    def save(self, episodes_done: int, totals: torch.Tensor, thetas: torch.Tensor, last: dict, *,
+             pass_state: PassState | None = None, rollout: dict | None = None) -> None:
+        """The scoring after ``episodes_done`` episodes; with ``pass_state``, the inference pass's state too
+        (the pass that runs with the scoring, or the one computed before it: ``episodes_done`` 0); with
+        ``rollout``, the rollout's env, transform and tensordict."""
         state = {"fingerprint": self.fingerprint, "episodes_done": episodes_done,
-                 "totals": totals[:, :episodes_done].cpu(), "thetas": thetas[:, :episodes_done].cpu(),
-                 **{f"last_{k}": v.cpu() for k, v in last.items()}}
+                 "totals": totals[:, :episodes_done].cpu().clone(), "thetas": thetas[:, :episodes_done].cpu().clone(),
+                 **{f"last_{k}": v.cpu() for k, v in last.items()},
+                 **({} if pass_state is None else {"pass": pass_state.to_dict()}),
+                 **({} if rollout is None else {"rollout": rollout})}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write(self.path, lambda f: torch.save(state, f))
 
@@ -405,6 +478,54 @@ class _ScoringState:
             last[key[len("last_"):]] = state[key].to(totals.device)
         log.info("test phase: resuming after episode %d of %d (%s)", done, totals.shape[1], self.path)
         return done
+
+    def restore_pass(self, totals: torch.Tensor | None, thetas: torch.Tensor | None,
+                     last: dict | None) -> PassState | None:
+        """The inference pass's saved state (None: none, or not this run's), the scoring's filled in where
+        ``totals`` is given."""
+        if not self.path.is_file():
+            return None
+        try:
+            state = torch.load(self.path, map_location="cpu", weights_only=True)
+            ok = state["fingerprint"] == self.fingerprint and "pass" in state
+            saved = PassState.from_dict(state["pass"]) if ok else None
+        except Exception as error:  # noqa: BLE001 - any damage: the file is only a shortcut, start again
+            log.warning("test phase state %s cannot be read (%s): starting the test phase again", self.path, error)
+            return None
+        if saved is None:
+            log.warning("test phase state %s holds no inference pass of this run: starting it again", self.path)
+            return None
+        if totals is not None:
+            done = int(state["episodes_done"])
+            totals[:, :done] = state["totals"].to(totals.device)
+            thetas[:, :done] = state["thetas"].to(thetas.device)
+            for key in (k for k in state if k.startswith("last_")):
+                last[key[len("last_"):]] = state[key].to(totals.device)
+        log.info("test phase: resuming the inference pass after episode %d (%s)", saved.episode, self.path)
+        return saved
+
+    def restore_rollout(self, env, td: TensorDict, totals: torch.Tensor,
+                        thetas: torch.Tensor) -> tuple[int, TensorDict]:
+        """Put the saved rollout back into ``env`` (freshly reset) and the scoring; return (episodes done,
+        the tensordict to go on from), or (0, ``td``) where nothing of this run was saved."""
+        if not self.path.is_file():
+            return 0, td
+        try:
+            state = torch.load(self.path, map_location="cpu", weights_only=True)
+            ok = state["fingerprint"] == self.fingerprint and "rollout" in state
+        except Exception as error:  # noqa: BLE001 - any damage: the file is only a shortcut, start again
+            log.warning("test phase state %s cannot be read (%s): rolling out from episode 1", self.path, error)
+            return 0, td
+        if not ok:
+            log.warning("test phase state %s holds no rollout of this run: rolling out from episode 1", self.path)
+            return 0, td
+        done, saved = int(state["episodes_done"]), state["rollout"]
+        totals[:, :done] = state["totals"].to(totals.device)
+        thetas[:, :done] = state["thetas"].to(thetas.device)
+        env.base_env.restore(saved["env"])
+        env.transform.restore(saved["transform"])
+        log.info("test phase: resuming the rollout after episode %d (%s)", done, self.path)
+        return done, TensorDict(saved["td"], batch_size=td.batch_size, device=td.device)
 
     def remove(self) -> None:
         self.path.unlink(missing_ok=True)

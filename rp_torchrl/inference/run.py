@@ -20,6 +20,7 @@ a partner model's population calls for (docs/partners.md).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable, Mapping
 
 import torch
@@ -34,6 +35,24 @@ if TYPE_CHECKING:  # the pass only calls the modules' methods: no import of base
 
 # draw(e, n): x's episodes e..e+n-1 (0-based) of every row, (x_cells, x_actions), each (N, n, T)
 Draw = Callable[[int, int], tuple[torch.Tensor, torch.Tensor]]
+
+
+class _GeneratorDraw:
+    """A draw whose randomness is a list of generators: its state between draws can be saved and
+    restored (:class:`PassState`), so that a resumed pass draws what the uninterrupted one drew."""
+
+    def __init__(self, draw: Draw, generators: list[torch.Generator]):
+        self._draw, self.generators = draw, generators
+
+    def __call__(self, e: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._draw(e, n)
+
+    def get_state(self) -> list[torch.Tensor]:
+        return [g.get_state() for g in self.generators]
+
+    def set_state(self, states: list[torch.Tensor]) -> None:
+        for g, state in zip(self.generators, states, strict=True):
+            g.set_state(state)
 # A block of episodes handed to the modules holds at most this many (row, step) or (row, grid point)
 # elements: enough that per-block overhead vanishes, few enough that its int64 indices and its
 # posteriors stay near 64 MB.
@@ -54,7 +73,7 @@ def sampled_episodes(sampler: PartnerSampler, type_idx: torch.Tensor, generator:
         cells, actions = sampler.sample(type_idx.repeat_interleave(n, 0), generator, dtype=dtype)
         return cells.view(N, n, -1), actions.view(N, n, -1)
 
-    return draw
+    return draw if generator is None else _GeneratorDraw(draw, [generator])
 
 
 def streamed_episodes(sampler: PartnerSampler, type_idx: torch.Tensor, *, type_keys: torch.Tensor, runs: int,
@@ -95,7 +114,7 @@ def streamed_episodes(sampler: PartnerSampler, type_idx: torch.Tensor, *, type_k
         # back to the pass's layout, partner-major: row k * R + r, episode j (a copy of one byte a step)
         return tuple(x.view(K, n, R, -1).transpose(1, 2).reshape(K * R, n, -1) for x in (cells, actions))
 
-    return draw
+    return _GeneratorDraw(draw, generators)
 
 
 def given_episodes(x_cells: torch.Tensor, x_actions: torch.Tensor) -> Draw:
@@ -129,6 +148,41 @@ def population_episodes(population: Population, spec: GameSpec, *, type_keys: to
                              seed=seed, schedule=lambda e, n: population.bank_index(e, n, runs))
 
 
+@dataclass
+class PassState:
+    """The pass between two draws, whole: what resumes it to the uninterrupted pass's estimates.
+
+    ``episode``: the episodes done (a multiple of ``per_draw``); ``states``: each module's state;
+    ``current``: what each module emits now, (theta (N, 2), posterior (N, K) or None); ``draw``: the
+    draw's generator states (None: a draw without randomness of its own); ``stored``: the estimates so
+    far, (N, episode + 1, 2) per module, where the pass stores them."""
+
+    episode: int
+    states: dict[str, TensorDict]
+    current: dict[str, tuple[torch.Tensor, torch.Tensor | None]]
+    draw: list[torch.Tensor] | None
+    stored: dict[str, torch.Tensor] | None
+
+    def to_dict(self) -> dict:
+        """Plain tensors, ints and dicts (``torch.load(weights_only=True)`` reads them back)."""
+        # clones: a view would save its whole storage (a block's posteriors, all E estimates)
+        def own(x: torch.Tensor | None) -> torch.Tensor | None:
+            return None if x is None else x.detach().cpu().clone()
+
+        return {"episode": self.episode,
+                "states": {name: td.cpu().clone().to_dict() for name, td in self.states.items()},
+                "batch": {name: list(td.batch_size) for name, td in self.states.items()},
+                "current": {name: {"theta": own(th), "posterior": own(po)} for name, (th, po) in self.current.items()},
+                "draw": self.draw,
+                "stored": None if self.stored is None else {k: own(v) for k, v in self.stored.items()}}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PassState:
+        states = {name: TensorDict(value, batch_size=d["batch"][name]) for name, value in d["states"].items()}
+        current = {name: (v["theta"], v["posterior"]) for name, v in d["current"].items()}
+        return cls(episode=int(d["episode"]), states=states, current=current, draw=d["draw"], stored=d["stored"])
+
+
 def _emitted(theta: torch.Tensor, posterior: torch.Tensor | None) -> TensorDict:
     """What a module emits for one episode; contiguous, as ``estimate`` returns it (a slice of a
     block's (N, n, 2) estimates is strided, and downstream round-off may depend on the layout)."""
@@ -141,7 +195,9 @@ def _emitted(theta: torch.Tensor, posterior: torch.Tensor | None) -> TensorDict:
 def inference_pass(modules: Mapping[str, TypeInference], *, rows: int, episodes: int, draw: Draw | None, per_draw: int,
                    true_theta: torch.Tensor | None = None, partner_keys: torch.Tensor | None = None, device=None,
                    on_episode: Callable[[int, dict[str, TensorDict]], None] | None = None,
-                   with_posterior: bool = False, store: bool = True) -> dict[str, torch.Tensor]:
+                   with_posterior: bool = False, store: bool = True,
+                   on_boundary: Callable[[PassState], None] | None = None,
+                   resume: PassState | None = None) -> dict[str, torch.Tensor]:
     """Run ``modules`` on the same episodes of x: ``rows`` fresh partners, ``episodes`` episodes each.
 
     Args:
@@ -160,6 +216,10 @@ def inference_pass(modules: Mapping[str, TypeInference], *, rows: int, episodes:
             ``with_posterior``, ``theta_posterior`` (N, posterior_size) for modules that have one.
         with_posterior: compute the posteriors for ``on_episode``.
         store: return the estimates.
+        on_boundary: ``on_boundary(state)`` between two draws (after episode ``state.episode``): the
+            pass's :class:`PassState`, for a caller that checkpoints it (or stops there).
+        resume: a :class:`PassState` saved by ``on_boundary``: the pass continues from it, to the
+            estimates of the uninterrupted pass.
 
     Returns:
         ``{name: (N, E + 1, 2)}`` (empty with ``store=False``): index e is the estimate used in
@@ -183,10 +243,23 @@ def inference_pass(modules: Mapping[str, TypeInference], *, rows: int, episodes:
         for name, (theta, _) in current.items():
             out[name][:, 0] = theta
     observing = any(m.observes for m in modules.values())
+    e = 0
+    if resume is not None:
+        e, states = resume.episode, {name: td.to(device) for name, td in resume.states.items()}
+        current = {name: (th.to(device), None if po is None else po.to(device))
+                   for name, (th, po) in resume.current.items()}
+        if resume.draw is not None:
+            draw.set_state(resume.draw)
+        if store:
+            for name, done in resume.stored.items():
+                out[name][:, :e + 1] = done.to(device)
     # grid points a block's posteriors span (the posterior-mean modules make them whether asked or not)
     width = max(m.posterior_size or 1 for m in modules.values())
-    e = 0
     while e < episodes:
+        if on_boundary is not None and e > (resume.episode if resume is not None else 0):
+            on_boundary(PassState(episode=e, states=states, current=current,
+                                  draw=draw.get_state() if hasattr(draw, "get_state") else None,
+                                  stored={name: v[:, :e + 1] for name, v in out.items()} if store else None))
         n_draw = min(per_draw, episodes - e)
         x_cells, x_actions = draw(e, n_draw) if observing else (None, None)
         steps = x_cells.shape[-1] if observing else 1
