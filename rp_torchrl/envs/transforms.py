@@ -24,6 +24,26 @@ from ..inference.base import TypeInference
 
 
 class ThetaTransform(Transform):
+    """Appends what a :class:`~rp_torchrl.inference.TypeInference` module infers to each observation;
+    see the module docstring for the keys.
+
+    Examples:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from rp_torchrl.envs import GatheringEnv, ThetaTransform
+        >>> from rp_torchrl.inference import BayesInference
+        >>> transform = ThetaTransform(BayesInference(grid_step=1.0))  # a posterior over Theta_1.0's 9 points
+        >>> env = TransformedEnv(GatheringEnv(batch_size=4, seed=0), transform)
+        >>> td = env.reset()
+        >>> td["observation_aug"].shape, td["theta_posterior"].shape
+        (torch.Size([4, 52]), torch.Size([4, 9]))
+        >>> td["theta_t"][0].tolist()  # the prior's mean
+        [0.0, 0.0]
+        >>> td["action"] = torch.full((4,), 4)  # y stays
+        >>> td, td_next = env.step_and_maybe_reset(td)
+        >>> transform.state["counts"].sum(-1).tolist()  # x's (cell, action) of that step, counted per row
+        [1.0, 1.0, 1.0, 1.0]
+    """
+
     def __init__(self, inference: TypeInference, *, out_key: str = "theta_t", observation_key: str = "observation",
                  augmented_key: str = "observation_aug", posterior_key: str = "theta_posterior"):
         super().__init__(in_keys=[], out_keys=[out_key, augmented_key])

@@ -10,6 +10,10 @@ episodes go; in episode e agent y plays ``s -> psi(s, theta_e)``.
   or, with ``score_episodes``, at chosen ones (the estimates still run through every episode).
 * ``rollout``: every step is sampled through the TorchRL pipeline: GatheringEnv, the
   ThetaTransform fed by the inference module, the policy module.
+
+Source: the test phase of Algorithm 1 and the evaluation of the experiments of Ghosh, Tschiatschek,
+Mahdavi and Singla, *Towards Deployment of Robust AI Agents for Human-Machine Partnerships*
+(arXiv:1910.02330).
 """
 
 from __future__ import annotations
@@ -52,7 +56,22 @@ STREAMS = "per-type streams/2"
 
 @dataclass
 class EvalConfig:
-    """Size of the protocol: test types Theta_type_step, ``runs`` x ``episodes`` each."""
+    """Size of the protocol: test types Theta_type_step, ``runs`` x ``episodes`` each.
+
+    Examples:
+        >>> from rp_torchrl.game import GameSpec
+        >>> from rp_torchrl.inference import BayesInference
+        >>> from rp_torchrl.policies import PoolPolicy
+        >>> cfg = EvalConfig(type_step=1.0, runs=2, episodes=3)  # the 9 types of Theta_1.0, 2 runs of 3 episodes
+        >>> spec = GameSpec(horizon=20)
+        >>> results = run_protocol(PoolPolicy.from_grid(1.0, spec), BayesInference(spec, grid_step=1.0), spec, cfg)
+        >>> results.totals.shape  # (types, runs, episodes)
+        torch.Size([9, 2, 3])
+        >>> EvalConfig(episodes=20, score_episodes="log").scored  # the episodes the exact mode scores
+        [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 13, 14, 16, 18, 20]
+        >>> EvalConfig(type_step=1.0, shard="2/3").shard_index, EvalConfig(type_step=1.0, shard="2/3").shard_count
+        (2, 3)
+    """
 
     type_step: float = 0.1
     runs: int = 10

@@ -53,7 +53,21 @@ class ProtocolResults:
 
     A partner whose type changes within a run (``partner=switching``, docs/partners.md) is scored per
     segment: ``optimal[k, r, e]`` is then G of the best response to x's table in that episode, and
-    ``truth[k, r, e]`` x's true type then (None: ``types[k]`` throughout)."""
+    ``truth[k, r, e]`` x's true type then (None: ``types[k]`` throughout).
+
+    Examples:
+        >>> types = torch.tensor([[1.0, -1.0], [-1.0, 1.0]], dtype=torch.float64)  # K = 2 test types
+        >>> totals = torch.tensor([[[8.0, 10.0]], [[6.0, 9.0]]], dtype=torch.float64)  # R = 1 run, E = 2 episodes
+        >>> res = ProtocolResults(types=types, totals=totals, thetas=torch.zeros(2, 1, 2, 2, dtype=torch.float64),
+        ...                       optimal=torch.tensor([10.0, 9.0], dtype=torch.float64))
+        >>> res.regret[:, 0].tolist()  # (K, R, E): optimal - totals
+        [[2.0, 0.0], [3.0, 0.0]]
+        >>> curves = res.curves()
+        >>> curves["regret_avg"].tolist(), curves["regret_worst"].tolist()  # per episode, over the types
+        ([2.5, 0.0], [3.0, 0.0])
+        >>> round(res.inference_error[0, 0, 0].item(), 4)  # |theta_e - theta_test|, theta_e = (0, 0)
+        1.4142
+    """
 
     types: torch.Tensor  # (K, 2)
     totals: torch.Tensor  # (K, R, E)

@@ -22,7 +22,23 @@ from ..game.tables import parallel_map
 
 
 class ExpectedReturns:
-    """``G[k, table]`` for the types of ``mdps`` (K rows) and any deterministic tables."""
+    """``G[k, table]`` for the types of ``mdps`` (K rows) and any deterministic tables.
+
+    Examples:
+        >>> from rp_torchrl.game import GameSpec, gathering_mdp, theta_grid
+        >>> from rp_torchrl.game.tables import best_responses
+        >>> spec = GameSpec(horizon=20)
+        >>> grid = theta_grid(1.0)  # K = 9 types
+        >>> returns = ExpectedReturns(gathering_mdp(grid, spec), spec.horizon)
+        >>> tables = best_responses(grid, spec).policy  # (9, 625): each type's best response
+        >>> G = returns.of_tables(torch.arange(9), tables)  # each type against its own best response
+        >>> G.shape, G.dtype, returns.solved
+        (torch.Size([9]), torch.float64, 9)
+        >>> torch.equal(returns.of_tables(torch.arange(9), tables), G), returns.solved  # memoised: none solved again
+        (True, 9)
+        >>> returns.of_candidates(torch.tensor([0, 8]), torch.tensor([8, 8]), tables).shape  # candidate 8 at types 0, 8
+        torch.Size([2])
+    """
 
     def __init__(self, mdps: FactoredMDP, horizon: int, *, rows_per_batch: int = 512, full_table=None):
         """``full_table(candidates) -> (K, P)``, if given, supplies every candidate's G at once

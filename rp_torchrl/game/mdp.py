@@ -114,6 +114,19 @@ class FactoredMDP(TabularMDP):
     """Agent y's MDP with an autonomous partner: ``T = Px[x, x'] * P[a, y, y']``.
 
     ``partner_kernel`` (B, C, C), ``agent_kernel`` (A, C, C), ``reward`` (B, C*C) on ``s = x*C + y``.
+
+    Examples:
+        >>> from rp_torchrl.game import GameSpec, theta_grid
+        >>> spec = GameSpec(horizon=20)
+        >>> mdp = gathering_mdp(theta_grid(1.0), spec)  # y's MDP M(theta) for each of 9 types
+        >>> mdp.batch_size, mdp.num_states, mdp.num_actions, tuple(mdp.partner_kernel.shape)
+        (9, 625, 5, (9, 25, 25))
+        >>> pi = torch.full((9, 625, 5), 0.2, dtype=torch.float64)  # y moves uniformly at random
+        >>> G = mdp.episode_totals(pi, spec.horizon)  # exact expected total of a 20-step episode
+        >>> G.shape, torch.allclose(G, mdp.episode_totals_reference(pi, spec.horizon))
+        (torch.Size([9]), True)
+        >>> mdp.backup(torch.zeros(9, 625, dtype=torch.float64)).shape  # Q[b, s, a]
+        torch.Size([9, 625, 5])
     """
 
     partner_kernel: torch.Tensor

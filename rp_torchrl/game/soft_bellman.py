@@ -17,6 +17,9 @@ stopping rule for the whole batch). :func:`solve_soft_bellman_banded` and
 a move changes the cell index by at most ``size`` (one grid row), so ``I - gamma P_pi`` is banded,
 and it is strictly diagonally dominant (its off-diagonal row sums are ``gamma < 1``), so Gaussian
 elimination needs no pivoting and creates no fill-in outside the band (:func:`solve_banded_`).
+
+Source: agent x's behaviour model in the experiments of Ghosh, Tschiatschek, Mahdavi and Singla,
+*Towards Deployment of Robust AI Agents for Human-Machine Partnerships* (arXiv:1910.02330).
 """
 
 from __future__ import annotations

@@ -6,6 +6,10 @@
 * ``episode_return``: ``G(pi) = E[sum_{t=1}^{H} R(s_t)]``, the expected total reward of an episode.
 
 Policies are deterministic tables (B, S) of action ids or stochastic tables (B, S, A).
+
+Source: the utility J of Eq. (1) and the best response of Eq. (2) of Ghosh, Tschiatschek, Mahdavi and
+Singla, *Towards Deployment of Robust AI Agents for Human-Machine Partnerships* (arXiv:1910.02330); G is
+the episode total its experiments report.
 """
 
 from __future__ import annotations

@@ -50,6 +50,17 @@ class GameSpec:
     one of its four neighbours uniformly (off-grid moves stay put); y pays ``collision_cost``
     for sharing x's cell and ``proximity_cost`` for standing next to it; discount ``gamma``;
     x's soft-Bellman temperature ``tau``; ``horizon`` steps per episode.
+
+    Examples:
+        >>> spec = GameSpec(horizon=20, gamma=0.9)
+        >>> spec.num_cells, spec.num_states, spec.start_state
+        (25, 625, 24)
+        >>> spec.to_dict()["fruit_cells"]
+        (4, 20)
+        >>> GameSpec(size=1)
+        Traceback (most recent call last):
+            ...
+        ValueError: env.size must be an integer in 2..10; got 1
     """
 
     size: int = 5

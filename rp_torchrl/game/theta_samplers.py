@@ -15,7 +15,14 @@ class ThetaSampler:
 
 
 class UniformTheta(ThetaSampler):
-    """Uniform on the box ``[low, high]^2`` (default: all of Theta)."""
+    """Uniform on the box ``[low, high]^2`` (default: all of Theta).
+
+    Examples:
+        >>> sampler = UniformTheta(low=-0.5, high=0.5)
+        >>> theta = sampler(4, torch.Generator().manual_seed(0))
+        >>> theta.shape, theta.dtype, bool((theta.abs() <= 0.5).all())
+        (torch.Size([4, 2]), torch.float64, True)
+    """
 
     def __init__(self, low: float = THETA_LOW, high: float = THETA_HIGH):
         if not (THETA_LOW <= low < high <= THETA_HIGH):
@@ -31,7 +38,16 @@ class UniformTheta(ThetaSampler):
 
 
 class GridTheta(ThetaSampler):
-    """Uniform over the points of the grid Theta_step (e.g. Theta_0.25 for AdaptDQN training)."""
+    """Uniform over the points of the grid Theta_step (e.g. Theta_0.25 for AdaptDQN training).
+
+    Examples:
+        >>> sampler = GridTheta(step=1.0)  # the 9 points of Theta_1.0
+        >>> theta = sampler(5, torch.Generator().manual_seed(0))
+        >>> theta.shape, set(theta.flatten().tolist()) <= {-1.0, 0.0, 1.0}
+        (torch.Size([5, 2]), True)
+        >>> sampler
+        GridTheta(step=1.0)
+    """
 
     def __init__(self, step: float = 0.25):
         self.step = step

@@ -50,7 +50,26 @@ def check_trajectories(x_cells: torch.Tensor, x_actions: torch.Tensor | None, nu
 
 
 class TypeInference(nn.Module):
-    """Base class. Subclasses implement the state and its updates; see the module docstring."""
+    """Base class. Subclasses implement the state and its updates; see the module docstring.
+
+    Examples:
+        The life cycle of the module docstring, on a concrete module (a posterior over Theta_1.0's
+        9 points), for two partners who both show x heading right along the top row, to fruit 1:
+
+        >>> from rp_torchrl.inference import BayesInference
+        >>> module = BayesInference(grid_step=1.0)
+        >>> everyone = torch.ones(2, dtype=torch.bool)
+        >>> state = module.new_partner(module.init_state(2), everyone)  # both at the prior
+        >>> module.estimate(state).tolist()
+        [[0.0, 0.0], [0.0, 0.0]]
+        >>> state = module.start_episode(state, everyone)
+        >>> for t, cell in enumerate([0, 1, 2, 3]):  # step t: x at cell, then action 3 ("right")
+        ...     state = module.observe(state, torch.full((2,), t), torch.full((2,), cell), torch.full((2,), 3))
+        >>> state = module.end_episode(state, everyone)  # update_every="episode": theta_t changes here
+        >>> theta = module.estimate(state)
+        >>> theta.shape, theta.dtype, bool((theta[:, 0] > theta[:, 1]).all())  # fruit 1 valued above fruit 2
+        (torch.Size([2, 2]), torch.float64, True)
+    """
 
     update_every: str = "episode"
     posterior_size: int | None = None  # length of the posterior vector, for modules that have one
@@ -160,7 +179,15 @@ class TypeInference(nn.Module):
 
 
 class OracleInference(TypeInference):
-    """Emits the true type (the reference: what perfect inference would give)."""
+    """Emits the true type (the reference: what perfect inference would give).
+
+    Examples:
+        >>> module = OracleInference()
+        >>> true_theta = torch.tensor([[0.5, -1.0], [0.0, 1.0]], dtype=torch.float64)
+        >>> state = module.new_partner(module.init_state(2), torch.ones(2, dtype=torch.bool), true_theta)
+        >>> module.estimate(state).tolist()
+        [[0.5, -1.0], [0.0, 1.0]]
+    """
 
     observes = False
 
@@ -178,7 +205,13 @@ class OracleInference(TypeInference):
 
 
 class FixedInference(TypeInference):
-    """Emits a constant theta (e.g. (0, 0), the prior of MCE-IRL, or a chosen type)."""
+    """Emits a constant theta (e.g. (0, 0), the prior of MCE-IRL, or a chosen type).
+
+    Examples:
+        >>> module = FixedInference(theta=(0.5, -0.25))
+        >>> module.estimate(module.init_state(3)).tolist()
+        [[0.5, -0.25], [0.5, -0.25], [0.5, -0.25]]
+    """
 
     observes = False
 
@@ -206,6 +239,18 @@ class RandomInference(TypeInference):
 
     With a best-response policy this is the Rand baseline of docs/game.md: a type drawn uniformly
     per run, acted on throughout.
+
+    Examples:
+        >>> module = RandomInference(seed=0)
+        >>> state = module.new_partner(module.init_state(3), torch.ones(3, dtype=torch.bool))
+        >>> theta = module.estimate(state)  # one uniform draw per partner, kept
+        >>> theta.shape, bool((theta.abs() <= 1).all())
+        (torch.Size([3, 2]), True)
+        >>> keys = torch.tensor([7, 8, 9])  # partner keys: each partner's draw is its own
+        >>> three = module.new_partner(module.init_state(3), torch.ones(3, dtype=torch.bool), partner_keys=keys)
+        >>> one = module.new_partner(module.init_state(1), torch.ones(1, dtype=torch.bool), partner_keys=keys[1:2])
+        >>> torch.equal(three["theta"][1], one["theta"][0])  # whatever else shares the batch
+        True
     """
 
     observes = False

@@ -64,6 +64,25 @@ class BayesInference(TypeInference):
     State (TensorDict, batch [N]): ``log_likelihood`` (N, K), the summed log-likelihood of the
     data taken into account so far, and ``counts`` (N, C*A), the (cell, action) counts of the
     episode in progress not yet taken into account (always zero with "step" updates).
+
+    Examples:
+        >>> from rp_torchrl.game import soft_bellman_policy
+        >>> from rp_torchrl.game.sampling import PartnerSampler
+        >>> spec = GameSpec(horizon=20)
+        >>> true_theta = torch.tensor([[1.0, -1.0], [-1.0, 1.0]], dtype=torch.float64)
+        >>> sampler = PartnerSampler(soft_bellman_policy(true_theta, spec).policy, spec)
+        >>> cells, actions = sampler.sample(torch.arange(2).repeat_interleave(5), torch.Generator().manual_seed(0))
+        >>> x_cells, x_actions = cells.reshape(2, 5, 20), actions.reshape(2, 5, 20)  # 5 episodes per partner
+        >>> module = BayesInference(spec, grid_step=1.0)
+        >>> module.posterior_size
+        9
+        >>> estimates = module.infer(x_cells, x_actions)  # before each episode and after the last
+        >>> estimates.shape
+        torch.Size([2, 6, 2])
+        >>> estimates[:, -1].round(decimals=1).tolist()  # the valued fruit is plain; the other less so
+        [[1.0, -0.5], [-0.5, 1.0]]
+        >>> BayesInference(spec, grid_step=1.0, emit="map").infer(x_cells, x_actions)[0, -1].tolist()
+        [1.0, -1.0]
     """
 
     def __init__(self, spec: GameSpec | None = None, *, grid_step: float = 0.1, grid_points=None,

@@ -15,6 +15,10 @@ to round-off), so the update has no sampling noise beyond the observed episode i
 estimate stays fixed inside an episode (``update_every = "episode"``). Whole chunks of episodes
 (:meth:`MCEIRLInference.run_episodes`) get their mu_hat in one pass; only the theta updates,
 which depend on each other, run episode by episode.
+
+Source: the inference module of Ghosh, Tschiatschek, Mahdavi and Singla, *Towards Deployment of Robust
+AI Agents for Human-Machine Partnerships* (arXiv:1910.02330), section "Inference Procedure" and the
+experimental setup, after Ziebart's maximum causal entropy IRL (Ziebart, 2010).
 """
 
 from __future__ import annotations
@@ -51,6 +55,22 @@ class MCEIRLInference(TypeInference):
 
     State (TensorDict, batch [N]): ``theta`` (N, 2) the current estimate theta_e, and
     ``mu_hat`` (N, 2) the discounted feature counts of the episode in progress.
+
+    Examples:
+        >>> from rp_torchrl.game import soft_bellman_policy
+        >>> from rp_torchrl.game.sampling import PartnerSampler
+        >>> spec = GameSpec(horizon=20)  # mu(theta) is over whole 20-step episodes
+        >>> true_theta = torch.tensor([[1.0, -1.0], [-1.0, 1.0]], dtype=torch.float64)
+        >>> sampler = PartnerSampler(soft_bellman_policy(true_theta, spec).policy, spec)
+        >>> cells, actions = sampler.sample(torch.arange(2).repeat_interleave(5), torch.Generator().manual_seed(0))
+        >>> module = MCEIRLInference(spec, eta=0.2)
+        >>> estimates = module.infer(cells.reshape(2, 5, 20), actions.reshape(2, 5, 20))  # 5 episodes per partner
+        >>> estimates.shape  # theta_1 = init, then the estimate after each episode
+        torch.Size([2, 6, 2])
+        >>> estimates[:, 0].tolist()
+        [[0.0, 0.0], [0.0, 0.0]]
+        >>> estimates[:, -1].round(decimals=1).tolist()
+        [[1.0, -0.1], [-0.1, 1.0]]
     """
 
     update_every = "episode"

@@ -6,6 +6,10 @@
 * FixedMM / FixedBest: one best response, chosen among the candidates {pi*_theta : theta in
   Theta_0.1} by its worst-case or mean regret in J over the types Theta_0.1
   (:func:`fixed_candidate`), played as a one-point :class:`PoolPolicy` whatever theta_t says.
+
+Source: the baselines of the experiments of Ghosh, Tschiatschek, Mahdavi and Singla, *Towards Deployment
+of Robust AI Agents for Human-Machine Partnerships* (arXiv:1910.02330); FixedMM is the fixed policy of
+the paper's max-min problem (its Eq. (3)).
 """
 
 from __future__ import annotations

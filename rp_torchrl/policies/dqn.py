@@ -11,6 +11,10 @@ docs/game.md allows): a positive factor changes no greedy action.
 
 Training lives in :mod:`rp_torchrl.training.adaptdqn`; this module holds what a trained
 network needs at test time: :class:`AdaptDQNPolicy` and the checkpoint helpers.
+
+Source: AdaptDQN of Ghosh, Tschiatschek, Mahdavi and Singla, *Towards Deployment of Robust AI Agents for
+Human-Machine Partnerships* (arXiv:1910.02330), section "Training procedure AdaptDQN", Algorithm 3 and
+Figure 2 (b).
 """
 
 from __future__ import annotations

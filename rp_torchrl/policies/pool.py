@@ -1,4 +1,9 @@
-"""AdaptPool: a pool of best responses over a grid of types, nearest-neighbour pick (docs/game.md)."""
+"""AdaptPool: a pool of best responses over a grid of types, nearest-neighbour pick (docs/game.md).
+
+Source: AdaptPool of Ghosh, Tschiatschek, Mahdavi and Singla, *Towards Deployment of Robust AI Agents
+for Human-Machine Partnerships* (arXiv:1910.02330), section "Training procedure AdaptPool", Algorithm 2
+(training) and Figure 2 (a) (the test phase's nearest-neighbour pick).
+"""
 
 from __future__ import annotations
 

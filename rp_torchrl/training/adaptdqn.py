@@ -16,6 +16,9 @@ linearly from 1.0 to 0.01 over training), collected by a ``torchrl.collectors.Co
 
 ``scale = 1 - gamma`` by default, so the network predicts ``(1 - gamma) Q``: values of order 1,
 and no greedy action changes.
+
+Source: the training process of AdaptDQN, Algorithm 3 of Ghosh, Tschiatschek, Mahdavi and Singla,
+*Towards Deployment of Robust AI Agents for Human-Machine Partnerships* (arXiv:1910.02330).
 """
 
 from __future__ import annotations

@@ -1,0 +1,34 @@
+"""The ``Examples:`` blocks of the public classes' docstrings run and print what they claim (standard doctest)."""
+
+import doctest
+import importlib
+
+import pytest
+
+MODULES = [
+    "rp_torchrl.envs.transforms",
+    "rp_torchrl.evaluation.protocol",
+    "rp_torchrl.evaluation.results",
+    "rp_torchrl.evaluation.returns",
+    "rp_torchrl.game.mdp",
+    "rp_torchrl.game.spec",
+    "rp_torchrl.game.theta_samplers",
+    "rp_torchrl.inference.base",
+    "rp_torchrl.inference.bayes",
+    "rp_torchrl.inference.mce_irl",
+    "rp_torchrl.policies.base",
+    "rp_torchrl.policies.baselines",
+    "rp_torchrl.policies.pool",
+    "rp_torchrl.policies.risk",
+    "rp_torchrl.policies.dqn",
+    "rp_torchrl.run",
+]
+
+
+@pytest.mark.parametrize("name", MODULES)
+def test_docstring_examples(name):
+    module = importlib.import_module(name)
+    failed, attempted = doctest.testmod(module, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE,
+                                        raise_on_error=False, verbose=False)
+    assert attempted > 0, f"{name} has no examples"
+    assert failed == 0, f"{failed} of {attempted} examples of {name} failed (doctest's report above)"
