@@ -43,7 +43,20 @@ class _NoBar:
 
 @dataclass
 class RunContext:
-    """Folders, device, seed and loggers of a run; passed to every training procedure."""
+    """Folders, device, seed and loggers of a run; passed to every training procedure.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl.record.loggers import CSVLogger
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     logger = CSVLogger(exp_name="demo", log_dir=folder)
+        ...     ctx = RunContext(output_dir=Path(folder), seed=1, logger=logger, progress=False)
+        ...     ctx.log({"eval/regret_avg": 1.5}, step=1)  # to the logger's files
+        ...     ctx.progress_bar(10, "test phase").update()  # progress=False: a bar that shows nothing
+        ...     ctx.close()
+        ...     print(ctx.test_phase_file.name, sorted(p.name for p in Path(folder).rglob("*.csv")))
+        test_phase.pt ['regret_avg.csv']
+    """
 
     output_dir: Path
     device: torch.device = torch.device("cpu")

@@ -4,6 +4,7 @@ import doctest
 import importlib
 
 import pytest
+import torch
 
 MODULES = [
     "rp_torchrl.envs.transforms",
@@ -22,13 +23,23 @@ MODULES = [
     "rp_torchrl.policies.risk",
     "rp_torchrl.policies.dqn",
     "rp_torchrl.run",
+    "rp_torchrl.envs.gathering",
+    "rp_torchrl.game.partners",
+    "rp_torchrl.game.sampling",
+    "rp_torchrl.inference.bayes_tau",
+    "rp_torchrl.stop",
+    "rp_torchrl.training.adaptdqn",
 ]
 
 
 @pytest.mark.parametrize("name", MODULES)
 def test_docstring_examples(name):
     module = importlib.import_module(name)
-    failed, attempted = doctest.testmod(module, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE,
-                                        raise_on_error=False, verbose=False)
+    rng = torch.random.get_rng_state()  # some examples draw from torch's global generator (a network's init)
+    try:
+        failed, attempted = doctest.testmod(module, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE,
+                                            raise_on_error=False, verbose=False)
+    finally:
+        torch.random.set_rng_state(rng)
     assert attempted > 0, f"{name} has no examples"
     assert failed == 0, f"{failed} of {attempted} examples of {name} failed (doctest's report above)"

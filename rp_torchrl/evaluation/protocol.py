@@ -69,7 +69,8 @@ class EvalConfig:
         torch.Size([9, 2, 3])
         >>> EvalConfig(episodes=20, score_episodes="log").scored  # the episodes the exact mode scores
         [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 13, 14, 16, 18, 20]
-        >>> EvalConfig(type_step=1.0, shard="2/3").shard_index, EvalConfig(type_step=1.0, shard="2/3").shard_count
+        >>> sharded = EvalConfig(type_step=1.0, shard="2/3")  # every 3rd type from the 2nd: 1, 4, 7
+        >>> sharded.shard_index, sharded.shard_count
         (2, 3)
     """
 

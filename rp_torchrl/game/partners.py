@@ -96,9 +96,11 @@ class Population:
         key: what identifies the population in cache keys (``()`` for the model).
 
     Examples:
+        >>> from rp_torchrl.game import GameSpec, theta_grid
         >>> spec = GameSpec()
         >>> pop = EpsilonOptimalPartner(epsilon=0.1).population(theta_grid(1.0), spec, runs=2, episodes=5)
-        >>> pop.policies.shape, pop.bank_index(0, 5, runs=2).shape  # (9, 25, 5), (18, 5)
+        >>> pop.policies.shape, pop.bank_index(0, 5, runs=2).shape
+        (torch.Size([9, 25, 5]), torch.Size([18, 5]))
     """
 
     thetas: torch.Tensor
@@ -223,6 +225,7 @@ class SoftBellmanPartner(PartnerModel):
     """docs/game.md's x, soft-Bellman with temperature ``tau`` (None: ``env.tau``, the model itself).
 
     Examples:
+        >>> from rp_torchrl.game import GameSpec, theta_grid
         >>> SoftBellmanPartner(tau=0.3).policies(theta_grid(1.0), GameSpec()).shape
         torch.Size([9, 25, 5])
     """
@@ -246,8 +249,9 @@ class EpsilonOptimalPartner(PartnerModel):
     probability ``epsilon``, a uniformly random one: ``pi = (1 - eps) onehot(pi*) + eps / A``.
 
     Examples:
-        >>> EpsilonOptimalPartner(epsilon=0.3).policies(theta_grid(1.0), GameSpec()).amin()  # 0.3 / 5
-        tensor(0.0600, dtype=torch.float64)
+        >>> from rp_torchrl.game import GameSpec, theta_grid
+        >>> round(float(EpsilonOptimalPartner(epsilon=0.3).policies(theta_grid(1.0), GameSpec()).amin()), 4)  # 0.3 / 5
+        0.06
     """
 
     epsilon: float = 0.1
@@ -276,7 +280,11 @@ class OffGridPartner(PartnerModel):
     (``seed``, k), so every algo, run seed and shard meets the same partners.
 
     Examples:
-        >>> OffGridPartner(seed=0).population(theta_grid(1.0), GameSpec(), runs=1, episodes=1).types[:2]
+        >>> from rp_torchrl.game import GameSpec, theta_grid
+        >>> population = OffGridPartner(seed=0).population(theta_grid(1.0), GameSpec(), runs=1, episodes=1)
+        >>> population.types[:2].round(decimals=2)
+        tensor([[ 0.2000, -0.1600],
+                [-0.0700,  0.5000]], dtype=torch.float64)
     """
 
     seed: int = 0
@@ -306,8 +314,10 @@ class SwitchingPartner(PartnerModel):
     ``k * R + r``.
 
     Examples:
+        >>> from rp_torchrl.game import GameSpec, theta_grid
         >>> pop = SwitchingPartner(switch_episode=3).population(theta_grid(1.0), GameSpec(), runs=2, episodes=5)
-        >>> pop.bank_index(0, 5, runs=2)[0]  # type 0, run 0: grid point 0, then another from episode 3
+        >>> pop.bank_index(0, 5, runs=2)[0]  # type 0, run 0: grid point 0, then another from episode 3 (0-based)
+        tensor([0, 0, 7, 7, 7])
     """
 
     switch_episode: int | None = None
@@ -371,7 +381,8 @@ class Replay:
 
     Examples:
         >>> replay = load_replay(REPLAY_EXAMPLE, num_cells=25)
-        >>> replay.cells.shape, replay.lines[0, 0].tolist()  # (4, 1, 3, 500), [1, 2, 3]
+        >>> replay.cells.shape, replay.lines[0, 0].tolist()  # the file's line of each episode
+        (torch.Size([4, 1, 3, 500]), [1, 2, 3])
     """
 
     cells: torch.Tensor  # (K, R, E, T) uint8 or int16

@@ -86,9 +86,10 @@ class MoveTable:
 
     Examples:
         >>> table = kernel_move_table(GameSpec())  # y's moves: rows (action, cell)
-        >>> u = torch.rand(3, dtype=torch.float64)
+        >>> u = torch.tensor([0.1, 0.5, 0.95], dtype=torch.float64)
         >>> pick = table.draw(table.row_offset(torch.full((3,), 4 * 25 + 12)), u)  # "stay" at cell 12
         >>> table.lookup("cell", pick)  # mostly 12, sometimes a neighbour
+        tensor([12, 12, 12], dtype=torch.uint8)
     """
 
     #: rows per alias build in :meth:`set_laws` (bounds its temporaries for huge banks)
@@ -240,10 +241,12 @@ class PartnerSampler:
     straight into time-major output rows (uint8 tables for uint8 output).
 
     Examples:
+        >>> from rp_torchrl.game import soft_bellman_policy, theta_grid
         >>> spec = GameSpec()
         >>> sampler = PartnerSampler(soft_bellman_policy(theta_grid(0.5), spec).policy, spec)
         >>> cells, actions = sampler.sample(torch.arange(25).repeat(4), torch.Generator().manual_seed(0))
         >>> cells.shape  # (100, spec.horizon)
+        torch.Size([100, 500])
     """
 
     def __init__(self, policy: torch.Tensor, spec: GameSpec):

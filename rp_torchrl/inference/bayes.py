@@ -79,7 +79,7 @@ class BayesInference(TypeInference):
         >>> estimates = module.infer(x_cells, x_actions)  # before each episode and after the last
         >>> estimates.shape
         torch.Size([2, 6, 2])
-        >>> estimates[:, -1].round(decimals=1).tolist()  # the valued fruit is plain; the other less so
+        >>> estimates[:, -1].round(decimals=1).tolist()  # the fruit x goes for is clear; the other, less so
         [[1.0, -0.5], [-0.5, 1.0]]
         >>> BayesInference(spec, grid_step=1.0, emit="map").infer(x_cells, x_actions)[0, -1].tolist()
         [1.0, -1.0]

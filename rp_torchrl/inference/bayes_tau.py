@@ -94,9 +94,15 @@ class BayesTauInference(TypeInference):
     data taken in, and ``counts`` (N, C * A) of the episode in progress not yet taken in.
 
     Examples:
+        >>> from rp_torchrl.game import soft_bellman_policy, theta_grid
+        >>> from rp_torchrl.game.sampling import PartnerSampler
         >>> module = BayesTauInference(GameSpec(), grid_step=0.5, taus=[0.3, 1.0, 3.0])
-        >>> module.posterior_size, module.joint_size  # (25, 75)
-        >>> estimates = module.infer(x_cells, x_actions)  # (N, E + 1, 2): the posterior mean of theta
+        >>> module.posterior_size, module.joint_size
+        (25, 75)
+        >>> sampler = PartnerSampler(soft_bellman_policy(theta_grid(0.5), GameSpec()).policy, GameSpec())
+        >>> x_cells, x_actions = sampler.sample(torch.tensor([0, 24]), torch.Generator().manual_seed(0))
+        >>> module.infer(x_cells[:, None], x_actions[:, None]).shape  # (N, E + 1, 2): the posterior mean of theta
+        torch.Size([2, 2, 2])
     """
 
     def __init__(self, spec: GameSpec | None = None, *, grid_step: float = 0.1, grid_points=None, taus=None,

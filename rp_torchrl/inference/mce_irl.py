@@ -69,7 +69,7 @@ class MCEIRLInference(TypeInference):
         torch.Size([2, 6, 2])
         >>> estimates[:, 0].tolist()
         [[0.0, 0.0], [0.0, 0.0]]
-        >>> estimates[:, -1].round(decimals=1).tolist()
+        >>> estimates[:, -1].round(decimals=1).tolist()  # each partner's valued fruit found
         [[1.0, -0.1], [-0.1, 1.0]]
     """
 

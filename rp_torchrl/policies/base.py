@@ -20,7 +20,21 @@ from ..game.spec import GameSpec
 
 
 class TypeConditionedPolicy(TensorDictModuleBase):
-    """Base class: subclasses implement :meth:`action_table` (and may override :meth:`actions`)."""
+    """Base class: subclasses implement :meth:`action_table` (and may override :meth:`actions`).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> class StayPolicy(TypeConditionedPolicy):
+        ...     def action_table(self, theta):  # "stay" (action 4) in every joint state, whatever theta
+        ...         return torch.full((len(theta), self.spec.num_states), 4)
+        >>> policy = StayPolicy()
+        >>> policy.in_keys, policy.out_keys
+        (['x_cell', 'y_cell', 'theta_t'], ['action'])
+        >>> td = TensorDict(x_cell=torch.tensor([0, 12]), y_cell=torch.tensor([24, 3]), theta_t=torch.zeros(2, 2),
+        ...                 batch_size=[2])
+        >>> policy(td)["action"].tolist()
+        [4, 4]
+    """
 
     def __init__(self, spec: GameSpec | None = None, theta_key: str = "theta_t", action_key: str = "action"):
         super().__init__()

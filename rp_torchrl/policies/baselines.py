@@ -25,7 +25,18 @@ from .pool import PoolPolicy
 
 
 class BestResponsePolicy(TypeConditionedPolicy):
-    """``psi(s, theta) = pi*_theta(s)``, solved exactly on demand and memoised per theta."""
+    """``psi(s, theta) = pi*_theta(s)``, solved exactly on demand and memoised per theta.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> policy = BestResponsePolicy(GameSpec())
+        >>> policy.action_table(theta_grid(1.0)).shape  # pi*_theta of 9 types, over the 625 joint states
+        torch.Size([9, 625])
+        >>> td = TensorDict(x_cell=torch.tensor([0, 0]), y_cell=torch.tensor([24, 24]),
+        ...                 theta_t=torch.tensor([[1.0, -1.0], [-1.0, 1.0]]), batch_size=[2])
+        >>> policy(td)["action"].tolist()  # from y's corner: up to fruit 1 (cell 4), left to fruit 2 (cell 20)
+        [0, 1]
+    """
 
     def __init__(self, spec: GameSpec | None = None, max_cached: int = 100_000, **keys):
         super().__init__(spec, **keys)

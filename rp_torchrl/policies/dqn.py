@@ -144,6 +144,19 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
     writes) or, where it is absent, builds it from ``x_cell``, ``y_cell`` and ``theta_t``; writes
     ``action_value`` (the network's output) and, through TorchRL's ``QValueModule``, ``action`` (its
     argmax: the lowest action among exact ties) and ``chosen_action_value``.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> policy = AdaptDQNPolicy(make_q_network(GameSpec()), GameSpec())  # an untrained network, for the shapes
+        >>> td = TensorDict(x_cell=torch.tensor([0, 12]), y_cell=torch.tensor([24, 3]), theta_t=torch.zeros(2, 2),
+        ...                 batch_size=[2])
+        >>> td = policy(td)  # builds observation_aug from the cells and theta_t
+        >>> td["action_value"].shape, td["action"].shape
+        (torch.Size([2, 5]), torch.Size([2]))
+        >>> torch.equal(td["action"], td["action_value"].argmax(-1))
+        True
+        >>> policy.action_table(torch.zeros(3, 2)).shape  # the greedy table per type: (N, S)
+        torch.Size([3, 625])
     """
 
     def __init__(self, q_network: nn.Module, spec: GameSpec | None = None, *, observation_key: str = "observation_aug",

@@ -26,6 +26,15 @@ class PoolPolicy(TypeConditionedPolicy):
 
     ``points`` (K, 2) are the pool's types and ``tables`` (K, S) their best responses. A pool of
     one point is a fixed policy (FixedMM, FixedBest).
+
+    Examples:
+        >>> pool = PoolPolicy.from_grid(1.0, GameSpec())  # AdaptPool_1.0: the best responses of Theta_1.0's 9 types
+        >>> pool.points.shape, pool.tables.shape
+        (torch.Size([9, 2]), torch.Size([9, 625]))
+        >>> pool.pick(torch.tensor([[0.9, -0.8], [0.2, 0.4]])).tolist()  # nearest points (1, -1) and (0, 0)
+        [6, 4]
+        >>> torch.equal(pool.action_table(torch.tensor([[0.9, -0.8]])), pool.tables[6:7])
+        True
     """
 
     def __init__(self, points: torch.Tensor, tables: torch.Tensor, spec: GameSpec | None = None, **keys):

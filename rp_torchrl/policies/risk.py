@@ -168,6 +168,19 @@ class PosteriorPoolPolicy(TypeConditionedPolicy):
 
     In a rollout the first step of an episode is the one whose ``x_action`` is -1 (GatheringEnv
     writes it on every reset).
+
+    Examples:
+        >>> spec = GameSpec(horizon=20)
+        >>> grid = theta_grid(1.0)  # the posterior's 9 points, and the candidates' types
+        >>> tables = best_responses(grid, spec).policy  # (9, 625)
+        >>> policy = PosteriorPoolPolicy(grid, grid, tables, g_regret_table(grid, tables, spec), spec=spec,
+        ...                              rule="minimax", level=0.9)
+        >>> posterior = torch.full((2, 9), 1 / 9, dtype=torch.float64)  # row 0: uniform
+        >>> posterior[1] = torch.nn.functional.one_hot(torch.tensor(6), 9)  # row 1: certain of (1, -1)
+        >>> policy.scores(posterior).shape  # (rows, candidates)
+        torch.Size([2, 9])
+        >>> policy.pick(posterior).tolist()  # the uniform row hedges; the certain one best-responds
+        [1, 6]
     """
 
     default_rule = "risk"
@@ -327,13 +340,37 @@ def check_same_grid(grid: torch.Tensor, inference_grid: torch.Tensor, tol: float
 
 class RiskPoolPolicy(PosteriorPoolPolicy):
     """:class:`PosteriorPoolPolicy` whose rule is ``"risk"``: the candidate of least posterior-expected
-    regret."""
+    regret.
+
+    Examples:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from rp_torchrl.envs import GatheringEnv, ThetaTransform
+        >>> from rp_torchrl.inference import BayesInference
+        >>> spec = GameSpec(horizon=20)
+        >>> inference = BayesInference(spec, grid_step=1.0)
+        >>> policy = RiskPoolPolicy.from_grids(eps=1.0, spec=spec, inference=inference)  # on the inference's grid
+        >>> policy.rule, policy.posterior_size, policy.candidate_tables.shape
+        ('risk', 9, torch.Size([9, 625]))
+        >>> env = TransformedEnv(GatheringEnv(spec, batch_size=3, seed=0), ThetaTransform(inference))
+        >>> td = policy(env.reset())  # reads "theta_posterior", writes "action"
+        >>> td["action"].shape, td["action"].dtype
+        (torch.Size([3]), torch.int64)
+    """
 
     default_rule = "risk"
 
 
 class MinimaxPoolPolicy(PosteriorPoolPolicy):
     """:class:`PosteriorPoolPolicy` whose rule is ``"minimax"``: the candidate of least worst regret
-    over the posterior's credible set of mass ``level``."""
+    over the posterior's credible set of mass ``level``.
+
+    Examples:
+        >>> policy = MinimaxPoolPolicy.from_grids(grid_step=1.0, eps=1.0, spec=GameSpec(horizon=20), level=0.9)
+        >>> policy.rule, policy.level
+        ('minimax', 0.9)
+        >>> certain = torch.nn.functional.one_hot(torch.tensor([0, 8]), 9).double()  # sure of (-1, -1), of (1, 1)
+        >>> policy.pick(certain).tolist()  # each its own best response
+        [0, 8]
+    """
 
     default_rule = "minimax"
