@@ -347,6 +347,27 @@ def test_a_resumed_training_ends_with_the_uninterrupted_network(q_cache, tmp_pat
     assert torch.load(path, weights_only=True)["step"] == 10  # the last checkpoint is the finished network
 
 
+def test_a_resumed_td_training_ends_with_the_uninterrupted_network(q_cache, tmp_path):
+    """td mode: the checkpoint of a stopped run holds the replay buffer (and the target network), so the
+    resumed run samples what the uninterrupted one sampled and ends with its network bit for bit; the
+    final checkpoint leaves the buffer out."""
+    args = dict(target="td", total_frames=64 * 100 * 10, steps_per_batch=100, updates_per_batch=4,
+                replay_size=5_000, minibatch_size=256)
+    whole = small_trainer(q_cache, **args)
+    whole.train()
+    path = tmp_path / "checkpoint.pt"
+    stopping = small_trainer(q_cache, **args, checkpoint_path=path, stop=lambda: signal.SIGTERM)
+    with pytest.raises(Interrupted):
+        stopping.train()
+    assert "replay" in torch.load(path, weights_only=True)
+    resumed = small_trainer(q_cache, **args, checkpoint_path=path)
+    resumed.load_checkpoint(path)
+    resumed.train()
+    for a, b in zip(whole.q_network.state_dict().values(), resumed.q_network.state_dict().values()):
+        assert torch.equal(a, b)
+    assert "replay" not in torch.load(path, weights_only=True)  # the finished network only
+
+
 def test_a_resume_with_another_budget_or_a_checkpoint_off_a_segment_is_refused(q_cache, tmp_path):
     trainer = small_trainer(q_cache, total_frames=64 * 100 * 5, steps_per_batch=100, updates_per_batch=2)
     trainer.train()

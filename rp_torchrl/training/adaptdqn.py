@@ -217,8 +217,8 @@ class AdaptDQNTrainer:
     env and collector whose random draws (types, moves, exploration, minibatches) are seeded by
     (``seed``, segment) alone. The state between segments is therefore the network, the optimiser,
     the lr schedule and the step, all in the checkpoint: a run resumed from any checkpoint ends with
-    the network of the uninterrupted run, bit for bit on CPU (paper mode; ``td`` mode's replay buffer
-    is not checkpointed, so a resumed ``td`` run refills it and differs).
+    the network of the uninterrupted run, bit for bit on CPU (``td`` mode's checkpoints also hold the
+    replay buffer while training runs, a few hundred MB at the defaults; the final checkpoint does not).
 
     Checkpoints: with ``checkpoint_path``, after every ``checkpoint_every`` batches (a multiple of
     ``segment_batches``; None: every segment) and at the end. With ``stop`` (a
@@ -341,6 +341,8 @@ class AdaptDQNTrainer:
         self.lr_scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
             self.optimizer, T_max=max(1, self.num_batches - 1), eta_min=self.lr_final)
         self.step = 0  # collected batches trained on so far
+        self._replay = None  # td mode: the replay buffer of the current run
+        self._replay_state = None  # td mode: a checkpoint's buffer, for the next training
 
     # ------------------------------------------------------------------ config
     def config(self) -> dict[str, Any]:
@@ -481,6 +483,10 @@ class AdaptDQNTrainer:
         adam = FusedAdamStep(self.optimizer)
         replay = TensorDictReplayBuffer(storage=LazyTensorStorage(self.replay_size, device=self.device),
                                         batch_size=self.minibatch_size)
+        if self._replay_state is not None:  # a resumed run: the buffer as the checkpoint left it
+            replay.load_state_dict(self._replay_state)
+            self._replay_state = None
+        self._replay = replay
 
         def update(batch) -> list[torch.Tensor]:
             transitions = batch.select("observation_aug", "action", ("next", "observation_aug"),
@@ -502,7 +508,8 @@ class AdaptDQNTrainer:
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
-        """The checkpoint: architecture, game, config, network, optimiser, lr schedule and step (td: target network)."""
+        """The checkpoint: architecture, game, config, network, optimiser, lr schedule and step (td: the target
+        network, and the replay buffer while training is not finished)."""
         ckpt = {
             "format": CHECKPOINT_FORMAT,
             "architecture": architecture(self.spec),
@@ -516,6 +523,8 @@ class AdaptDQNTrainer:
         }
         if self.target == "td":
             ckpt["loss_module"] = self.loss_module.state_dict()  # holds the target network's parameters
+            if self._replay is not None and self.step < self.num_batches:  # what a resumed run samples from
+                ckpt["replay"] = self._replay.state_dict()
         return ckpt
 
     def save_checkpoint(self, path: str | Path) -> Path:
@@ -547,7 +556,8 @@ class AdaptDQNTrainer:
         self.lr_scheduler.load_state_dict(ckpt["lr_scheduler"])
         if self.target == "td":
             self.loss_module.load_state_dict(ckpt["loss_module"])
-            if 0 < int(ckpt["step"]) < self.num_batches:
-                log.warning("td mode: the replay buffer is not checkpointed; the resumed run refills it, so its "
+            self._replay_state = ckpt.get("replay")
+            if self._replay_state is None and 0 < int(ckpt["step"]) < self.num_batches:
+                log.warning("td mode: this checkpoint holds no replay buffer; the resumed run refills it, so its "
                             "network will differ from an uninterrupted run's")
         self.step = int(ckpt["step"])
