@@ -114,7 +114,20 @@ def check_algo(train: DictConfig, spec: GameSpec) -> None:
 
 class RunParts(NamedTuple):
     """What a run is made of besides the policy it trains: the game, the inference module, the protocol
-    and the partner model."""
+    and the partner model.
+
+    Examples:
+        >>> from hydra import compose, initialize_config_dir
+        >>> from rp_torchrl.cli import CONF
+        >>> with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        ...     cfg = compose(config_name="config", overrides=["algo=adaptpool_1", "env.horizon=20",
+        ...                                                    "eval.type_step=1", "logger=none", "cache_dir=null"])
+        >>> parts = build_run(cfg)  # every field checked, nothing trained
+        >>> [type(part).__name__ for part in parts]
+        ['GameSpec', 'MCEIRLInference', 'EvalConfig', 'SoftBellmanPartner']
+        >>> parts.spec.horizon, parts.protocol.type_step, parts.protocol.mode
+        (20, 1, 'exact')
+    """
 
     spec: GameSpec
     inference: TypeInference

@@ -313,7 +313,16 @@ def check_device(device: str) -> torch.device:
 
 
 class ConfigError(SystemExit):
-    """A bad config, reported as one paragraph on stderr (no traceback), exit status 2, before any work."""
+    """A bad config, reported as one paragraph on stderr (no traceback), exit status 2, before any work.
+
+    Examples:
+        >>> try:
+        ...     with refuse_bad_config():  # a bad field's ValueError (the paragraph also goes to stderr)
+        ...         grid_points_per_side(0.3, "algo.eps")
+        ... except ConfigError as error:
+        ...     print(error.code, "|", error.message)
+        2 | config error: algo.eps must be a number in (0, 2] that divides 2, ... got 0.3
+    """
 
     def __init__(self, message: str):
         super().__init__(2)
@@ -370,7 +379,22 @@ def sweep_job(task: Callable[[DictConfig], Any]) -> Callable[[DictConfig], Any]:
 
 class FailedJobs(Callback):
     """Hydra callback (``hydra.callbacks`` in conf/config.yaml): at the end of a sweep, list the jobs that
-    recorded a failure (:func:`sweep_job`) and exit with status 1 if there are any."""
+    recorded a failure (:func:`sweep_job`) and exit with status 1 if there are any.
+
+    Examples:
+        >>> with tempfile.TemporaryDirectory() as sweep:
+        ...     config = OmegaConf.create({"hydra": {"sweep": {"dir": sweep}}})
+        ...     print(FailedJobs().on_multirun_end(config))  # no job failed: the sweep ends as it is
+        ...     job = Path(sweep) / "1_rand"
+        ...     job.mkdir()
+        ...     _ = (job / FAILED_FILE).write_text(json.dumps({"error": "config error: seed must be an integer"}))
+        ...     try:
+        ...         FailedJobs().on_multirun_end(config)  # lists the failed job on stderr
+        ...     except SystemExit as exit:
+        ...         print("exit status", exit.code)
+        None
+        exit status 1
+    """
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
         failed = sorted(Path(config.hydra.sweep.dir).rglob(FAILED_FILE))

@@ -19,7 +19,15 @@ SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 
 class Interrupted(Exception):
-    """A loop stopped at a signal after saving what resumes it; ``str()`` says where."""
+    """A loop stopped at a signal after saving what resumes it; ``str()`` says where.
+
+    Examples:
+        >>> error = Interrupted(signal.SIGTERM, "after the checkpoint of batch 40")
+        >>> str(error)
+        'stopped by SIGTERM after the checkpoint of batch 40'
+        >>> error.signum == signal.SIGTERM, error.exit_status  # train.py's exit status: 128 + 15
+        (True, 143)
+    """
 
     def __init__(self, signum: int, where: str):
         super().__init__(f"stopped by {signal.Signals(signum).name} {where}")

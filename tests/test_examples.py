@@ -29,6 +29,20 @@ MODULES = [
     "rp_torchrl.inference.bayes_tau",
     "rp_torchrl.stop",
     "rp_torchrl.training.adaptdqn",
+    "rp_torchrl.algos",
+    "rp_torchrl.game.soft_bellman",
+    "rp_torchrl.game.solvers",
+    "rp_torchrl.game.tables",
+    "rp_torchrl.inference.run",
+    "rp_torchrl.report.runs",
+    "rp_torchrl.report.statistics",
+    "rp_torchrl.report.summary",
+    "rp_torchrl.report.labels",
+    "rp_torchrl.theory.bound",
+    "rp_torchrl.theory.constants",
+    "rp_torchrl.theory.proof",
+    "rp_torchrl.evaluation.figures",
+    "rp_torchrl.bench.core",
 ]
 
 

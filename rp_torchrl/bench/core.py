@@ -18,6 +18,14 @@ class BenchContext:
     ``quick`` asks each section for a reduced problem (the whole bench under a minute); figures
     measured on a reduced problem say so in their ``note`` and scale up only where the cost is
     linear in the size (the note then names the extrapolation).
+
+    Examples:
+        >>> ctx = BenchContext(quick=True, only=("dqn",))
+        >>> ctx.device, ctx.threads, ctx.only
+        (device(type='cpu'), 1, ('dqn',))
+        >>> info = machine_info(ctx)
+        >>> info["device"], info["torch"] == torch.__version__
+        ('cpu', True)
     """
 
     quick: bool = False
@@ -34,6 +42,19 @@ class Figure:
     ``ratio`` is always "how many times better than the baseline" (> 1: faster or more throughput).
     ``target`` is the figure the project holds itself to (``None``: none), in ``unit``;
     ``met`` compares ``value`` with it.
+
+    Examples:
+        >>> step = Figure(section="dqn", name="update step", value=2.0, unit="ms", baseline_name="autograd",
+        ...               baseline=6.0, target=3.0)
+        >>> step.ratio, step.met  # 3 times faster than the baseline, within its target
+        (3.0, True)
+        >>> rate = Figure(section="env", name="env steps", value=5e5, unit="steps/s", baseline=1e5,
+        ...               higher_is_better=True)
+        >>> rate.ratio, rate.met  # no target
+        (5.0, None)
+        >>> d = rate.to_dict()
+        >>> d["ratio"], d["unit"], sorted(d)[:3]
+        (5.0, 'steps/s', ['baseline', 'baseline_name', 'extra'])
     """
 
     section: str

@@ -40,7 +40,21 @@ _MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
 
 @dataclass(frozen=True)
 class Band:
-    """A confidence band of one curve: its bounds at some (1-based) episodes."""
+    """A confidence band of one curve: its bounds at some (1-based) episodes.
+
+    Examples:
+        >>> types = torch.tensor([[1.0, -1.0], [-1.0, 1.0]], dtype=torch.float64)
+        >>> res = ProtocolResults(types=types, totals=torch.ones(2, 2, 3, dtype=torch.float64),
+        ...                       thetas=torch.zeros(2, 2, 3, 2, dtype=torch.float64),
+        ...                       optimal=torch.full((2,), 2.0, dtype=torch.float64))  # 2 types x 2 runs x 3 episodes
+        >>> band = Band(episodes=np.arange(1, 4), low=np.full(3, 0.5), high=np.full(3, 1.5))
+        >>> fig = curve_figure({"rand": res}, "regret", bands={"rand": {"regret_avg": band}})
+        >>> [len(ax.collections) for ax in fig.axes]  # shaded on the average panel only
+        [0, 1]
+        >>> "95% bootstrap band" in fig.get_suptitle()
+        True
+        >>> plt.close(fig)
+    """
 
     episodes: np.ndarray
     low: np.ndarray

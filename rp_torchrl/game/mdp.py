@@ -34,7 +34,29 @@ from .spec import GameSpec
 
 
 class TabularMDP:
-    """Interface: rewards ``reward[b, s]``, start distribution ``start[b, s]``, discount ``gamma``."""
+    """Interface: rewards ``reward[b, s]``, start distribution ``start[b, s]``, discount ``gamma``.
+
+    Examples:
+        The interface on agent y's gathering MDPs (:func:`gathering_mdp`, a :class:`FactoredMDP`):
+
+        >>> from rp_torchrl.game import theta_grid
+        >>> spec = GameSpec(horizon=20)
+        >>> mdp = gathering_mdp(theta_grid(1.0), spec)  # M(theta) for the 9 types of Theta_1.0
+        >>> isinstance(mdp, TabularMDP), mdp.batch_size, mdp.num_states, mdp.num_actions
+        (True, 9, 625, 5)
+        >>> sub = mdp.select(torch.tensor([2, 6]))  # theta = (-1, 1) and (1, -1)
+        >>> pi = torch.full((2, 625, 5), 0.2, dtype=torch.float64)  # y moves uniformly at random
+        >>> sub.backup(torch.zeros(2, 625, dtype=torch.float64)).shape  # Q[b, s, a]
+        torch.Size([2, 625, 5])
+        >>> v = sub.solve(pi, sub.reward)  # V^pi = (I - gamma P_pi)^-1 R
+        >>> v.shape, torch.allclose((pi * sub.backup(v)).sum(-1), v)  # V^pi(s) = sum_a pi(a|s) Q^pi(s, a)
+        (torch.Size([2, 625]), True)
+        >>> torch.allclose(sub.propagate(sub.start, pi).sum(-1), torch.ones(2, dtype=torch.float64))
+        True
+        >>> G = TabularMDP.episode_totals(sub, pi, spec.horizon)  # the interface's forward propagation
+        >>> G.shape, torch.allclose(G, sub.episode_totals(pi, spec.horizon))  # = FactoredMDP's own
+        (torch.Size([2]), True)
+    """
 
     reward: torch.Tensor
     start: torch.Tensor
@@ -81,6 +103,27 @@ class TabularMDP:
 
 @dataclass
 class DenseMDP(TabularMDP):
+    """A batch of MDPs with an explicit kernel ``kernel[b, s, a, s']`` (B, S, A, S), rewards ``reward[b, s]``
+    and start distribution ``start[b, s]``.
+
+    Examples:
+        Two states; action 0 stays, action 1 switches; only state 1 pays:
+
+        >>> from rp_torchrl.game.solvers import best_response
+        >>> eye = torch.eye(2, dtype=torch.float64)
+        >>> mdp = DenseMDP(kernel=torch.stack([eye, eye.flip(-1)], 1)[None],
+        ...                reward=torch.tensor([[0.0, 1.0]], dtype=torch.float64),
+        ...                start=torch.tensor([[1.0, 0.0]], dtype=torch.float64), gamma=0.9)
+        >>> mdp.batch_size, mdp.num_states, mdp.num_actions
+        (1, 2, 2)
+        >>> br = best_response(mdp)  # switch to state 1, then stay
+        >>> br.policy.tolist(), br.v.round(decimals=6).tolist()
+        ([[1, 0]], [[9.0, 10.0]])
+        >>> pi = torch.nn.functional.one_hot(br.policy, 2).double()
+        >>> mdp.episode_totals(pi, horizon=3).tolist()  # rewards 0, 1, 1
+        [2.0]
+    """
+
     kernel: torch.Tensor  # (B, S, A, S)
     reward: torch.Tensor  # (B, S)
     start: torch.Tensor  # (B, S)

@@ -33,6 +33,22 @@ from .spec import GameSpec, check_theta
 
 
 class SoftBellmanSolution(NamedTuple):
+    """Agent x's soft-Bellman policy with its soft values: ``pi^x(a | c) = exp((Q(c, a) - V(c)) / tau)``.
+
+    Examples:
+        >>> spec = GameSpec(horizon=20)
+        >>> theta = torch.tensor([[1.0, -1.0], [-1.0, 1.0]], dtype=torch.float64)
+        >>> solution = soft_bellman_policy(theta, spec)  # one per type
+        >>> solution.policy.shape, solution.q.shape, solution.v.shape
+        (torch.Size([2, 25, 5]), torch.Size([2, 25, 5]), torch.Size([2, 25]))
+        >>> torch.allclose(solution.policy.sum(-1), torch.ones(2, 25, dtype=torch.float64))
+        True
+        >>> torch.allclose(solution.policy, torch.exp((solution.q - solution.v[..., None]) / spec.tau))
+        True
+        >>> solution.policy[:, spec.start_x].argmax(-1).tolist()  # from cell 0: right to fruit 1, down to fruit 2
+        [3, 2]
+    """
+
     policy: torch.Tensor  # (..., C, A) pi^x(a | c)
     q: torch.Tensor  # (..., C, A)
     v: torch.Tensor  # (..., C)

@@ -24,6 +24,22 @@ TIE_TOL = 1e-9  # docs/game.md: actions within 1e-9 of the best count as tied
 
 
 class BestResponse(NamedTuple):
+    """What :func:`best_response` returns: pi* (``policy``, lowest action among ties), Q*, V* and the
+    number of policy-iteration steps.
+
+    Examples:
+        >>> from rp_torchrl.game import GameSpec, gathering_mdp
+        >>> spec = GameSpec(horizon=20)
+        >>> theta = torch.tensor([[1.0, -1.0], [-1.0, 1.0]], dtype=torch.float64)
+        >>> br = best_response(gathering_mdp(theta, spec))
+        >>> br.policy.shape, br.policy.dtype, br.q.shape, br.v.shape
+        (torch.Size([2, 625]), torch.int64, torch.Size([2, 625, 5]), torch.Size([2, 625]))
+        >>> torch.allclose(br.v, br.q.amax(-1)), br.iterations <= 5
+        (True, True)
+        >>> br.policy[:, spec.start_state].tolist()  # y from its corner: up to fruit 1, left to fruit 2
+        [0, 1]
+    """
+
     policy: torch.Tensor  # (B, S) int64
     q: torch.Tensor  # (B, S, A) Q*
     v: torch.Tensor  # (B, S) V*

@@ -240,7 +240,21 @@ def _threads(threads: int | None) -> int:
 
 # ---------------------------------------------------------------------- least-regret picks
 class RegretPick(NamedTuple):
-    """The chosen candidate and its exact J-regrets (its column is always evaluated in full)."""
+    """The chosen candidate and its exact J-regrets (its column is always evaluated in full).
+
+    Examples:
+        >>> from rp_torchrl.game.spec import theta_grid
+        >>> spec = GameSpec(horizon=20, gamma=0.9)
+        >>> types = theta_grid(1.0)  # the 9 types of Theta_1.0, their best responses the candidates
+        >>> picks = regret_picks(best_responses(types, spec).policy, types, spec)
+        >>> pick = picks["minimax"]
+        >>> pick.index, types[pick.index].tolist()
+        (4, [0.0, 0.0])
+        >>> round(pick.worst, 3), round(pick.mean, 3), 0.0 < pick.evaluated <= 1.0
+        (3.78, 1.769, True)
+        >>> picks["mean"].mean <= pick.mean <= pick.worst
+        True
+    """
 
     index: int
     worst: float  # max_k regret[k, index]

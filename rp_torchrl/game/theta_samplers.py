@@ -8,7 +8,18 @@ from .spec import THETA_HIGH, THETA_LOW, theta_grid
 
 
 class ThetaSampler:
-    """Draws ``n`` types, shape (n, 2), float64, with the given generator."""
+    """Draws ``n`` types, shape (n, 2), float64, with the given generator.
+
+    Examples:
+        >>> isinstance(UniformTheta(), ThetaSampler), isinstance(GridTheta(step=1.0), ThetaSampler)
+        (True, True)
+        >>> class Corner(ThetaSampler):  # a sampler of its own: every type at (1, 1)
+        ...     def __call__(self, n, generator=None, device=None):
+        ...         return torch.ones(n, 2, dtype=torch.float64, device=device)
+        >>> theta = Corner()(3, torch.Generator().manual_seed(0))
+        >>> theta.shape, theta.dtype
+        (torch.Size([3, 2]), torch.float64)
+    """
 
     def __call__(self, n: int, generator: torch.Generator | None = None, device=None) -> torch.Tensor:
         raise NotImplementedError

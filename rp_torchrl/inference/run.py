@@ -155,7 +155,29 @@ class PassState:
     ``episode``: the episodes done (a multiple of ``per_draw``); ``states``: each module's state;
     ``current``: what each module emits now, (theta (N, 2), posterior (N, K) or None); ``draw``: the
     draw's generator states (None: a draw without randomness of its own); ``stored``: the estimates so
-    far, (N, episode + 1, 2) per module, where the pass stores them."""
+    far, (N, episode + 1, 2) per module, where the pass stores them.
+
+    Examples:
+        Two partners whose 4 episodes of 3 steps (x heading right along the top row) are given, two
+        episodes a draw: the pass hands its state to ``on_boundary`` after episode 2.
+
+        >>> from rp_torchrl.inference import BayesInference
+        >>> x_cells = torch.tensor([0, 1, 2]).expand(2, 4, 3)  # (N, E, T)
+        >>> x_actions = torch.full((2, 4, 3), 3)  # "right"
+        >>> saved = []
+        >>> estimates = inference_pass({"bayes": BayesInference(grid_step=1.0)}, rows=2, episodes=4,
+        ...                            draw=given_episodes(x_cells, x_actions), per_draw=2,
+        ...                            on_boundary=saved.append)
+        >>> [state.episode for state in saved]
+        [2]
+        >>> state = saved[0]
+        >>> state.current["bayes"][0].shape, state.stored["bayes"].shape, state.draw is None
+        (torch.Size([2, 2]), torch.Size([2, 3, 2]), True)
+        >>> sorted(state.to_dict())
+        ['batch', 'current', 'draw', 'episode', 'states', 'stored']
+        >>> torch.equal(PassState.from_dict(state.to_dict()).current["bayes"][0], state.current["bayes"][0])
+        True
+    """
 
     episode: int
     states: dict[str, TensorDict]

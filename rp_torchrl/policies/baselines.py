@@ -58,7 +58,16 @@ class BestResponsePolicy(TypeConditionedPolicy):
 
 @dataclass
 class FixedChoice:
-    """The outcome of choosing a fixed policy: which candidate, and its exact J-regrets over the types."""
+    """The outcome of choosing a fixed policy: which candidate, and its exact J-regrets over the types.
+
+    Examples:
+        >>> choice = fixed_candidate("minimax", GameSpec(horizon=20, gamma=0.9), candidate_step=1.0,
+        ...                          type_step=1.0)  # FixedMM over the 9 types of Theta_1.0
+        >>> choice.criterion, choice.index, choice.theta.tolist(), choice.table.shape
+        ('minimax', 4, [0.0, 0.0], torch.Size([625]))
+        >>> round(choice.worst_regret, 3), round(choice.mean_regret, 3)
+        (3.78, 1.769)
+    """
 
     index: int
     theta: torch.Tensor  # (2,) the candidate's type

@@ -29,7 +29,19 @@ COMPOSE_ERRORS = (HydraException, yaml.YAMLError, OmegaConfBaseException, ValueE
 @dataclass(frozen=True)
 class RunName:
     """What a run's Hydra files say it was: its label in the report, its algo and inference module,
-    and the overrides of its command line."""
+    and the overrides of its command line.
+
+    Examples:
+        >>> config = OmegaConf.create({"algo": {"name": "adaptpool_1"},
+        ...                            "inference": {"_target_": "rp_torchrl.inference.BayesInference"}})
+        >>> run_name(Path("0_adaptpool_1"), config, OmegaConf.create())  # no hydra.yaml: nothing says it is unusual
+        RunName(label='adaptpool_1', algo='adaptpool_1', inference='BayesInference', overrides=())
+        >>> runtime = OmegaConf.create({"hydra": {"runtime": {"choices": {"inference": "bayes"}},
+        ...                                       "overrides": {"task": ["inference=bayes"]}}})
+        >>> name = run_name(Path("1_adaptpool_1"), config, runtime)  # the command line chose the inference
+        >>> name.label, name.inference, name.overrides
+        ('adaptpool_1 (bayes)', 'bayes', ('inference=bayes',))
+    """
 
     label: str
     algo: str

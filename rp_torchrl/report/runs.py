@@ -30,12 +30,44 @@ _LOG_TIME = re.compile(r"^\[(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3})\]")
 
 
 class NoRunsFound(FileNotFoundError):
-    """The sweep folder holds no run folder."""
+    """The sweep folder holds no run folder.
+
+    Examples:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as sweep:
+        ...     try:
+        ...         find_run_folders(sweep)  # an empty folder
+        ...     except NoRunsFound as error:
+        ...         print(isinstance(error, FileNotFoundError), str(error).startswith("no run folders under"))
+        True True
+    """
 
 
 @dataclass
 class SweepRun:
-    """One run folder of a sweep: its label in the report, its results and what it was."""
+    """One run folder of a sweep: its label in the report, its results and what it was.
+
+    Examples:
+        A run of 2 test types x 2 runs x 3 episodes, saved in a sweep folder and read back:
+
+        >>> import tempfile
+        >>> import torch
+        >>> types = torch.tensor([[1.0, -1.0], [-1.0, 1.0]], dtype=torch.float64)
+        >>> results = ProtocolResults(types=types, totals=torch.ones(2, 2, 3, dtype=torch.float64),
+        ...                           thetas=torch.zeros(2, 2, 3, 2, dtype=torch.float64),
+        ...                           optimal=torch.full((2,), 2.0, dtype=torch.float64))
+        >>> with tempfile.TemporaryDirectory() as sweep:
+        ...     job = Path(sweep) / "0_rand"
+        ...     results.save(job)
+        ...     (job / HYDRA_CONFIG).parent.mkdir()
+        ...     config = {"algo": {"name": "rand"}, "inference": {"_target_": "rp_torchrl.inference.RandomInference"}}
+        ...     OmegaConf.save(config, job / HYDRA_CONFIG)  # what Hydra writes beside it
+        ...     [run] = load_sweep(sweep)
+        ...     print(run.folder.name, run.label, run.algo, run.inference, tuple(run.results.totals.shape))
+        0_rand rand rand RandomInference (2, 2, 3)
+        >>> run.results.regret.mean().item(), run.job_seconds, run.shards  # no log: no job time
+        (1.0, None, [])
+    """
 
     folder: Path
     label: str

@@ -32,7 +32,19 @@ def number_or_none(value) -> float | None:
 
 @dataclass(frozen=True)
 class Estimate:
-    """A point estimate and its confidence interval (NaN where one run leaves nothing to resample)."""
+    """A point estimate and its confidence interval (NaN where one run leaves nothing to resample).
+
+    Examples:
+        >>> Estimate(point=1.234, low=1.0, high=1.5).format(2)
+        '1.23 [1.00, 1.50]'
+        >>> one_run = Estimate(point=-0.001, low=float("nan"), high=float("nan"))
+        >>> one_run.format(2), one_run.as_dict()  # no interval; JSON gets null, not NaN
+        ('0.00', {'point': -0.001, 'low': None, 'high': None})
+        >>> blocks = np.array([[[0.0, 1.0, 2.0], [1.0, 1.0, 1.0]]])  # (G, K, R): 1 block, 2 types, 3 runs
+        >>> mean = bootstrap_over_runs(blocks, n_resamples=99, seed=0)[0]["mean"]
+        >>> mean.point, mean.low <= mean.point <= mean.high
+        (1.0, True)
+    """
 
     point: float
     low: float
@@ -56,7 +68,17 @@ class Estimate:
 
 @dataclass(frozen=True)
 class Statistic:
-    """One number of the table: ``quantity`` (K, R, E) -> run-mean -> ``over_types`` reduction."""
+    """One number of the table: ``quantity`` (K, R, E) -> run-mean -> ``over_types`` reduction.
+
+    Examples:
+        >>> worst = STATISTICS[2]
+        >>> worst.key, worst.quantity, worst.over_types, worst.heading, worst.decimals
+        ('regret_worst', 'regret', 'max', 'worst-case regret', 2)
+        >>> [s.key for s in STATISTICS if s.over_types == "min"]  # the worst total reward is the least
+        ['total_reward_worst']
+        >>> MEAN_REGRET.key, MEAN_REGRET.over_types
+        ('mean_regret', 'mean')
+    """
 
     key: str  # as in ProtocolResults.curves() and curve_statistics
     quantity: str

@@ -17,7 +17,26 @@ from .statistics import DEFAULT_CONFIDENCE, DEFAULT_RESAMPLES, MEAN_REGRET, STAT
 @dataclass
 class RunSummary:
     """The table's numbers for one run: per reported episode {statistic key: Estimate}, and the
-    regret against Oracle averaged over all (scored) episodes."""
+    regret against Oracle averaged over all (scored) episodes.
+
+    Examples:
+        >>> import torch
+        >>> from rp_torchrl.evaluation.results import ProtocolResults
+        >>> types = torch.tensor([[1.0, -1.0], [-1.0, 1.0]], dtype=torch.float64)
+        >>> totals = torch.tensor([[[1.0, 2.0], [3.0, 2.0]], [[0.0, 1.0], [2.0, 1.0]]],
+        ...                       dtype=torch.float64)  # 2 types x 2 runs x 2 episodes
+        >>> results = ProtocolResults(types=types, totals=totals, thetas=torch.zeros(2, 2, 2, 2, dtype=torch.float64),
+        ...                           optimal=torch.full((2,), 3.0, dtype=torch.float64))
+        >>> run = SweepRun(folder=Path("sweep/0_rand"), label="rand", algo="rand", inference="random",
+        ...                results=results)
+        >>> summary = summarize_run(run, episodes=[1, 10], n_resamples=99)
+        >>> list(summary.at_episode)  # episode 10 lies beyond the run's 2: its last one is reported
+        [1, 2]
+        >>> summary.at_episode[2]["regret_avg"].point, summary.at_episode[2]["total_reward_worst"].point
+        (1.5, 1.0)
+        >>> summary.mean_regret.point
+        1.5
+    """
 
     run: SweepRun
     at_episode: dict[int, dict[str, Estimate]]
@@ -26,7 +45,24 @@ class RunSummary:
 
 @dataclass
 class SweepSummary:
-    """What report.md and report.json say about a sweep."""
+    """What report.md and report.json say about a sweep.
+
+    Examples:
+        >>> import torch
+        >>> from rp_torchrl.evaluation.results import ProtocolResults
+        >>> types = torch.tensor([[1.0, -1.0], [-1.0, 1.0]], dtype=torch.float64)
+        >>> totals = torch.tensor([[[1.0, 2.0], [3.0, 2.0]], [[0.0, 1.0], [2.0, 1.0]]],
+        ...                       dtype=torch.float64)  # 2 types x 2 runs x 2 episodes
+        >>> results = ProtocolResults(types=types, totals=totals, thetas=torch.zeros(2, 2, 2, 2, dtype=torch.float64),
+        ...                           optimal=torch.full((2,), 3.0, dtype=torch.float64))
+        >>> run = SweepRun(folder=Path("sweep/0_rand"), label="rand", algo="rand", inference="random",
+        ...                results=results)
+        >>> summary = summarize([run], "sweep", episodes=[1], n_resamples=99, incomplete=["1_oracle: failed"])
+        >>> summary.sweep, summary.episodes, len(summary.runs), summary.n_resamples
+        (PosixPath('sweep'), [1, 2], 1, 99)
+        >>> summary.notes[0]
+        '1 job(s) of the sweep left no readable result and are not in the report: 1_oracle: failed.'
+    """
 
     sweep: Path
     episodes: list[int]  # every episode some run reports

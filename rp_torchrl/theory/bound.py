@@ -34,7 +34,17 @@ POSITIVE_REGRET_TOL = 1e-8  # J is exact to 1e-8 (docs/game.md): smaller regrets
 
 
 class Constants(NamedTuple):
-    """The inputs of Theorem 2: the smoothness constants, r_max, the influence (L1) and gamma."""
+    """The inputs of Theorem 2: the smoothness constants, r_max, the influence (L1) and gamma.
+
+    Examples:
+        >>> c = Constants(alpha=0.5, beta=0.1, influence=1.0, r_max=2.0, gamma=0.9)
+        >>> round(float(stated_bound(0.1, c)), 3), round(float(corrected_bound(0.1, c)), 3)  # at eps = 0.1
+        (29.284, 58.569)
+        >>> round(float(sharp_bound(0.1, c)), 3), round(trivial_bound(c), 3)  # r_max / (1 - gamma) bounds every regret
+        (14.728, 20.0)
+        >>> round(eps_below_trivial(stated_bound, c), 4)  # only below this eps does the stated bound say more
+        0.0476
+    """
 
     alpha: float
     beta: float

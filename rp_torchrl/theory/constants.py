@@ -27,6 +27,17 @@ from ..game import GameSpec, joint_reward, single_agent_kernel, soft_bellman_pol
 
 
 class RewardRange(NamedTuple):
+    """The range of y's rewards over Theta and the joint states, and the shift into ``[0, r_max]``.
+
+    Examples:
+        >>> spec = GameSpec(horizon=20)
+        >>> r = reward_range(spec)  # over all of Theta: at its corners
+        >>> r
+        RewardRange(low=-6.0, high=1.0, shift=6.0, r_max=7.0)
+        >>> r.shift == -r.low, r.r_max == r.high - r.low
+        (True, True)
+    """
+
     low: float  # min over theta in Theta and joint states s of R_theta(s)
     high: float  # max of the same
     shift: float  # c = -low: R + c lies in [0, r_max] for every theta
@@ -34,7 +45,21 @@ class RewardRange(NamedTuple):
 
 
 class PairMax(NamedTuple):
-    """A maximum over ordered pairs (theta, theta') and states s, with where it is attained."""
+    """A maximum over ordered pairs (theta, theta') and states s, with where it is attained.
+
+    Examples:
+        >>> from rp_torchrl.game import theta_grid
+        >>> spec = GameSpec(horizon=20)
+        >>> r_max = reward_range(spec).r_max
+        >>> alpha = alpha_on_grid(theta_grid(1.0), spec, r_max)  # eq. (6)'s least alpha on Theta_1.0
+        >>> alpha.theta, alpha.theta_prime, alpha.state
+        ((-1.0, -1.0), (-1.0, 0.0), 20)
+        >>> round(alpha.value, 4), alpha.value <= alpha_exact(spec, r_max) + 1e-12  # the grid's max <= the sup
+        (0.1429, True)
+        >>> beta = beta_on_grid(theta_grid(1.0), spec)  # eq. (7); ``state`` is x's cell
+        >>> round(beta.value, 4), 0 <= beta.state < spec.num_cells
+        (1.1331, True)
+    """
 
     value: float
     theta: tuple[float, float]
@@ -43,6 +68,16 @@ class PairMax(NamedTuple):
 
 
 class Influence(NamedTuple):
+    """The influence I_x of eq. (8), in L1 and total variation, and a (state, action, partner actions) attaining it.
+
+    Examples:
+        >>> i = influence(GameSpec(horizon=20))
+        >>> round(i.l1, 6), round(i.tv, 6), i.state, i.action, i.partner_actions
+        (1.6, 0.8, 25, 0, (0, 1))
+        >>> i.tv == i.l1 / 2
+        True
+    """
+
     l1: float  # the paper's I_x (L1 norm), in [0, 2] in general
     tv: float  # the same under total variation (l1 / 2), in [0, 1]
     state: int  # a joint state s = x * C + y where it is attained

@@ -26,7 +26,21 @@ MODES = ("no_influence", "same_partner", "close_partner", "generic")
 
 
 class Family(NamedTuple):
-    """A batch of N two-type families with S states, y's A actions and x's B actions."""
+    """A batch of N two-type families with S states, y's A actions and x's B actions.
+
+    Examples:
+        >>> f = reward_only_instance(gamma=0.9, eta=0.05)  # N = 1, S = 3, A = B = 2
+        >>> f.joint_kernel.shape, f.partner.shape, f.reward.shape, f.start.shape, f.gamma
+        (torch.Size([1, 3, 2, 2, 3]), torch.Size([1, 2, 3, 2]), torch.Size([1, 2, 3]), torch.Size([1, 3]), 0.9)
+        >>> family_regrets(f).round(decimals=6).tolist()  # gamma / (1 - gamma) and 2 eta gamma / (1 - gamma)
+        [[9.0, 0.9]]
+        >>> c = family_constants(f)
+        >>> round(float(c.alpha), 6), float(c.beta), float(c.influence), float(c.r_max)
+        (0.55, 0.0, 0.0, 1.0)
+        >>> counts, _ = check_families(f)
+        >>> counts["stated_failures"], counts["corrected_failures"], counts["sharp_failures"]
+        (1, 0, 0)
+    """
 
     joint_kernel: torch.Tensor  # (N, S, A, B, S) T^{x,y}(s' | s, a, b)
     partner: torch.Tensor  # (N, 2, S, B) pi^x_theta(b | s), theta = 0, 1

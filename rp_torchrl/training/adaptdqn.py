@@ -95,6 +95,21 @@ class FusedAdamStep:
 
     It binds to the state tensors at its first direct step: make a new one after
     ``optimizer.load_state_dict`` (the trainer makes one per :meth:`AdaptDQNTrainer.train`).
+
+    Examples:
+        Three steps on ``|w|^2``, next to ``optimizer.step()`` on a copy:
+
+        >>> w = nn.Parameter(torch.tensor([1.0, -2.0]))
+        >>> copy = nn.Parameter(w.detach().clone())
+        >>> step, reference = FusedAdamStep(make_adam([w], lr=0.1)), make_adam([copy], lr=0.1)
+        >>> for _ in range(3):
+        ...     step([2 * w.detach()])  # the gradient passed in
+        ...     copy.grad = 2 * copy.detach()
+        ...     reference.step()
+        >>> torch.equal(w, copy), [round(v, 3) for v in w.tolist()]
+        (True, [0.702, -1.701])
+        >>> int(step.optimizer.state[w]["step"])  # Adam's own state, as optimizer.step() leaves it
+        3
     """
 
     def __init__(self, optimizer: torch.optim.Adam):
@@ -142,6 +157,22 @@ class RegressionStep:
     costs more than the arithmetic. The first layer's weight gradient is two ``index_add_`` of the
     (B, H) gradient into the one-hot columns plus a (2, B) x (B, H) product for theta's columns. The
     gradients equal autograd's to float32 round-off (tests/test_dqn.py); the update is :class:`FusedAdamStep`.
+
+    Examples:
+        >>> from rp_torchrl.policies.dqn import q_values_from_cells
+        >>> _ = torch.manual_seed(0)  # the network's init
+        >>> net = make_q_network(GameSpec())
+        >>> step = RegressionStep(net, make_adam(net.parameters(), lr=1e-2))
+        >>> cells = torch.tensor([[0, 25 + 24], [6, 25 + 18]])  # x's cell and C + y's cell, per sample
+        >>> theta, target = torch.tensor([[1.0, -1.0], [0.0, 0.5]]), torch.ones(2, 5)
+        >>> first = step(cells, theta, target)  # the loss before the step
+        >>> first.shape, first.dtype
+        (torch.Size([]), torch.float32)
+        >>> for _ in range(50):
+        ...     loss = step(cells, theta, target)
+        >>> q = q_values_from_cells(net, cells[:, 0], cells[:, 1] - 25, theta)  # the network's Q, (B, 5)
+        >>> bool(loss < first), torch.allclose((q - target).pow(2).mean(), step.gradients(cells, theta, target)[0])
+        (True, True)
     """
 
     def __init__(self, q_network: nn.Module, optimizer: torch.optim.Adam):
