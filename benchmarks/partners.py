@@ -32,7 +32,9 @@ from rp_torchrl.inference import BayesInference, FixedInference, MCEIRLInference
 from rp_torchrl.inference.bayes_tau import BayesTauInference  # noqa: E402
 from rp_torchrl.policies import BestResponsePolicy, PoolPolicy  # noqa: E402
 from rp_torchrl.policies.baselines import fixed_policy  # noqa: E402
+from rp_torchrl.policies.dqn import AdaptDQNPolicy  # noqa: E402
 from rp_torchrl.policies.risk import RiskPoolPolicy  # noqa: E402
+from rp_torchrl.report import bootstrap_over_runs  # noqa: E402
 
 
 def populations(switch_episode: int) -> dict:
@@ -47,10 +49,14 @@ def populations(switch_episode: int) -> dict:
     }
 
 
-def agents(spec: GameSpec, cache_dir, hazard: float) -> dict:
-    """name -> (policy, a function making its inference module)."""
+def agents(spec: GameSpec, cache_dir, hazard: float, adaptdqn: Path | None = None) -> dict:
+    """name -> (policy, a function making its inference module); ``adaptdqn``: a trained network's checkpoint
+    (e.g. the README sweep's), played with MCE-IRL as in the paper."""
     risk = RiskPoolPolicy.from_grids(grid_step=0.1, eps=0.25, spec=spec, cache_dir=cache_dir)
+    dqn = {} if adaptdqn is None else {
+        "AdaptDQN + MCE-IRL": (AdaptDQNPolicy.from_checkpoint(adaptdqn, spec), lambda: MCEIRLInference(spec))}
     return {
+        **dqn,
         "FixedBest": (fixed_policy("mean", spec, cache_dir=cache_dir), lambda: FixedInference(spec)),
         "AdaptPool_0.25 + MCE-IRL": (PoolPolicy.from_grid(0.25, spec, cache_dir=cache_dir),
                                      lambda: MCEIRLInference(spec)),
@@ -61,21 +67,28 @@ def agents(spec: GameSpec, cache_dir, hazard: float) -> dict:
     }
 
 
-def regret_figures(regret: torch.Tensor, episodes: list[int]) -> dict:
-    """Worst case over types and mean of the run-mean regret (K, R, E) at the given 1-based episodes."""
-    per_type = regret.mean(1)  # (K, E)
-    return {str(e): {"worst": float(per_type[:, e - 1].max()), "mean": float(per_type[:, e - 1].mean())}
-            for e in episodes}
+def regret_figures(regret: torch.Tensor, episodes: list[int], n_resamples: int = 9999) -> dict:
+    """Worst case over types and mean of the run-mean regret (K, R, E) at the given 1-based episodes, each with
+    the report's 95% percentile-bootstrap interval over runs (:func:`rp_torchrl.report.bootstrap_over_runs`)."""
+    blocks = regret[:, :, [e - 1 for e in episodes]].permute(2, 0, 1).numpy()  # (episodes, K, R)
+    estimates = bootstrap_over_runs(blocks, n_resamples=n_resamples)
+    return {str(e): {"worst": est["max"].point, "worst_ci": [est["max"].low, est["max"].high],
+                     "mean": est["mean"].point, "mean_ci": [est["mean"].low, est["mean"].high]}
+            for e, est in zip(episodes, estimates)}
 
 
 def markdown(results: dict, episode: int) -> str:
     """One table: agents by populations, ``worst / mean`` regret at ``episode``."""
     names = list(next(iter(results.values())))
-    lines = [f"| agent (episode {episode}: worst / mean) | " + " | ".join(results) + " |",
+    lines = [f"| agent (episode {episode}: worst [95% CI] / mean [95% CI]) | " + " | ".join(results) + " |",
              "| --- |" + " ---: |" * len(results)]
+
+    def cell(v: dict) -> str:
+        (wl, wh), (ml, mh) = v["worst_ci"], v["mean_ci"]
+        return f"{v['worst']:.1f} [{wl:.1f}, {wh:.1f}] / {v['mean']:.1f} [{ml:.1f}, {mh:.1f}]"
+
     for agent in names:
-        cells = [f"{r[agent][str(episode)]['worst']:.1f} / {r[agent][str(episode)]['mean']:.1f}"
-                 for r in results.values()]
+        cells = [cell(r[agent][str(episode)]) for r in results.values()]
         lines.append(f"| {agent} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -91,11 +104,13 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", type=Path, default=Path("outputs/partners.json"))
+    parser.add_argument("--adaptdqn-checkpoint", type=Path, default=None,
+                        help="a trained AdaptDQN checkpoint.pt: adds AdaptDQN + MCE-IRL to the agents")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     spec, cache_dir = GameSpec(), default_cache_dir()
     started = time.perf_counter()
-    table = agents(spec, cache_dir, args.hazard)
+    table = agents(spec, cache_dir, args.hazard, args.adaptdqn_checkpoint)
     results = {}
     for label, partner in populations(args.switch_episode).items():
         results[label] = {}
