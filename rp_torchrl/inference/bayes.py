@@ -51,6 +51,22 @@ def partner_log_policy(grid: torch.Tensor, spec: GameSpec) -> torch.Tensor:
     return (sol.q - sol.v[..., None]) / spec.tau
 
 
+def take_in_step(state: TensorDict, key: str, table: torch.Tensor, pair: torch.Tensor, mask: torch.Tensor | None,
+                 *, now: bool) -> None:
+    """One observed step per row, in place: ``state[key] += table[pair]`` (the log-likelihood of each grid
+    point) ``now``, else counted in ``state["counts"]`` for the episode's end; rows outside ``mask`` take
+    nothing. ``pair`` (N,): the rows ``c * A + a`` of ``table`` (C * A, grid points)."""
+    log_weight = state[key]
+    pair = pair.to(log_weight.device)
+    weight = torch.ones(pair.shape[0], dtype=torch.float64, device=log_weight.device)
+    if mask is not None:
+        weight = weight * mask.reshape(-1).to(weight)
+    if now:
+        log_weight += weight[:, None] * table.to(log_weight.device)[pair]
+    else:
+        state["counts"].scatter_add_(1, pair[:, None], weight[:, None])
+
+
 class BayesInference(TypeInference):
     """Posterior over a grid of types from x's observed actions; see the module docstring.
 
@@ -125,15 +141,8 @@ class BayesInference(TypeInference):
                 mask: torch.Tensor | None = None) -> TensorDict:
         """Take in one step: ``log_likelihood += log pi(a_t | x_t)`` now ("step") or at episode end."""
         check_trajectories(x_cell, x_action, self.spec.num_cells)
-        log_lik = state["log_likelihood"]
-        pair = self._pair_index(x_cell, x_action).to(log_lik.device)
-        weight = torch.ones(pair.shape[0], dtype=torch.float64, device=log_lik.device)
-        if mask is not None:
-            weight = weight * mask.reshape(-1).to(weight)
-        if self.update_every == "step":
-            log_lik += weight[:, None] * self.log_likelihood_table.to(log_lik.device)[pair]
-        else:
-            state["counts"].scatter_add_(1, pair[:, None], weight[:, None])
+        take_in_step(state, "log_likelihood", self.log_likelihood_table, self._pair_index(x_cell, x_action),
+                     mask, now=self.update_every == "step")
         return state
 
     def observe_episode(self, state: TensorDict, x_cells: torch.Tensor, x_actions: torch.Tensor) -> TensorDict:

@@ -37,7 +37,7 @@ from tensordict import TensorDict
 from ..game.solvers import first_argmin
 from ..game.spec import NUM_ACTIONS, GameSpec, theta_grid
 from .base import UPDATE_MODES, TypeInference, check_trajectories
-from .bayes import EMIT_MODES, MAP_TIE_TOL, check_grid_points, partner_log_policy
+from .bayes import EMIT_MODES, MAP_TIE_TOL, check_grid_points, partner_log_policy, take_in_step
 
 #: rows x joint grid points of one block of the chunked updates: ~32 MB of float64
 ROW_BLOCK_ELEMENTS = 1 << 22
@@ -144,15 +144,8 @@ class BayesTauInference(TypeInference):
                 mask: torch.Tensor | None = None) -> TensorDict:
         """Take in one step: now ("step") or at the episode's end ("episode")."""
         check_trajectories(x_cell, x_action, self.spec.num_cells)
-        log_weight = state["log_weight"]
-        pair = x_cell.to(log_weight.device).long() * NUM_ACTIONS + x_action.to(log_weight.device).long()
-        weight = torch.ones(pair.shape[0], dtype=torch.float64, device=log_weight.device)
-        if mask is not None:
-            weight = weight * mask.reshape(-1).to(weight)
-        if self.update_every == "step":
-            log_weight += weight[:, None] * self.log_likelihood_table.to(log_weight.device)[pair]
-        else:
-            state["counts"].scatter_add_(1, pair[:, None], weight[:, None])
+        pair = x_cell.long() * NUM_ACTIONS + x_action.long()
+        take_in_step(state, "log_weight", self.log_likelihood_table, pair, mask, now=self.update_every == "step")
         return state
 
     def end_episode(self, state: TensorDict, mask: torch.Tensor) -> TensorDict:
