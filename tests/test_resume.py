@@ -218,3 +218,23 @@ def test_a_rollout_stopped_between_episodes_resumes_to_identical_results(tmp_pat
     assert "resuming the rollout after episode 4" in caplog.text
     assert torch.equal(whole.totals, resumed.totals) and torch.equal(whole.thetas, resumed.thetas)
     assert not state.exists()
+
+
+def test_a_damaged_test_phase_state_is_reported_and_the_test_phase_runs_again(tmp_path, caplog):
+    """test_phase.pt is only a shortcut: a truncated one is named in a warning and the test phase starts
+    again, to the same results."""
+    from rp_torchrl.evaluation import EvalConfig, run_protocol
+    from rp_torchrl.game import GameSpec
+    from rp_torchrl.inference import BayesInference
+    from rp_torchrl.policies import PoolPolicy
+
+    spec = GameSpec()
+    policy, cfg = PoolPolicy.from_grid(1.0, spec), EvalConfig(type_step=1.0, runs=2, episodes=6, checkpoint_every=2)
+    whole = run_protocol(policy, BayesInference(spec, grid_step=1.0), spec, cfg, seed=1, sample_rows=36)
+    state = tmp_path / "test_phase.pt"
+    state.write_bytes(b"PK\x03\x04 not a whole file")
+    with caplog.at_level("WARNING", logger="rp_torchrl"):
+        again = run_protocol(policy, BayesInference(spec, grid_step=1.0), spec, cfg, seed=1, sample_rows=36,
+                             checkpoint_file=state, resume=True)
+    assert f"test phase state {state} cannot be read" in caplog.text
+    assert torch.equal(whole.totals, again.totals) and torch.equal(whole.thetas, again.thetas)

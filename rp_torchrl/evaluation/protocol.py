@@ -478,24 +478,40 @@ class _ScoringState:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write(self.path, lambda f: torch.save(state, f))
 
-    def restore(self, totals: torch.Tensor, thetas: torch.Tensor, last: dict) -> int:
-        """Fill what was saved into ``totals``, ``thetas`` and ``last``; return the episodes done (0: none)."""
+    def _load(self, part: str | None, then: str) -> dict | None:
+        """The saved state if it is this run's (and holds ``part``), else None with a warning that says
+        what happens ``then``: the file is only a shortcut, so any damage means starting that part again."""
         if not self.path.is_file():
-            return 0
+            return None
         try:
             state = torch.load(self.path, map_location="cpu", weights_only=True)
-            done = int(state["episodes_done"])
-            same = state["fingerprint"] == self.fingerprint and tuple(state["totals"].shape) == (len(totals), done)
-        except Exception as error:  # noqa: BLE001 - any damage: the file is only a shortcut, start again
-            log.warning("test phase state %s cannot be read (%s): scoring from episode 1", self.path, error)
-            return 0
-        if not same:
-            log.warning("test phase state %s belongs to another policy or protocol: scoring from episode 1", self.path)
-            return 0
+            ours = state["fingerprint"] == self.fingerprint and (part is None or part in state)
+        except Exception as error:  # noqa: BLE001 - any damage: start again
+            log.warning("test phase state %s cannot be read (%s): %s", self.path, error, then)
+            return None
+        if not ours:
+            log.warning("test phase state %s holds nothing of this run%s: %s", self.path,
+                        "" if part is None else f" ({part})", then)
+            return None
+        return state
+
+    @staticmethod
+    def _fill(state: dict, totals: torch.Tensor, thetas: torch.Tensor, last: dict | None) -> int:
+        """Put the saved totals, estimates and last scores back; return the episodes done."""
+        done = int(state["episodes_done"])
         totals[:, :done] = state["totals"].to(totals.device)
         thetas[:, :done] = state["thetas"].to(thetas.device)
-        for key in (k for k in state if k.startswith("last_")):
-            last[key[len("last_"):]] = state[key].to(totals.device)
+        if last is not None:
+            for key in (k for k in state if k.startswith("last_")):
+                last[key[len("last_"):]] = state[key].to(totals.device)
+        return done
+
+    def restore(self, totals: torch.Tensor, thetas: torch.Tensor, last: dict) -> int:
+        """Fill what was saved into ``totals``, ``thetas`` and ``last``; return the episodes done (0: none)."""
+        state = self._load(None, "scoring from episode 1")
+        if state is None or tuple(state["totals"].shape) != (len(totals), int(state["episodes_done"])):
+            return 0
+        done = self._fill(state, totals, thetas, last)
         log.info("test phase: resuming after episode %d of %d (%s)", done, totals.shape[1], self.path)
         return done
 
@@ -503,24 +519,17 @@ class _ScoringState:
                      last: dict | None) -> PassState | None:
         """The inference pass's saved state (None: none, or not this run's), the scoring's filled in where
         ``totals`` is given."""
-        if not self.path.is_file():
+        state = self._load("pass", "starting the inference pass again")
+        if state is None:
             return None
         try:
-            state = torch.load(self.path, map_location="cpu", weights_only=True)
-            ok = state["fingerprint"] == self.fingerprint and "pass" in state
-            saved = PassState.from_dict(state["pass"]) if ok else None
-        except Exception as error:  # noqa: BLE001 - any damage: the file is only a shortcut, start again
-            log.warning("test phase state %s cannot be read (%s): starting the test phase again", self.path, error)
-            return None
-        if saved is None:
-            log.warning("test phase state %s holds no inference pass of this run: starting it again", self.path)
+            saved = PassState.from_dict(state["pass"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as error:  # a damaged pass: start it again
+            log.warning("test phase state %s holds an unreadable inference pass (%s): starting it again",
+                        self.path, error)
             return None
         if totals is not None:
-            done = int(state["episodes_done"])
-            totals[:, :done] = state["totals"].to(totals.device)
-            thetas[:, :done] = state["thetas"].to(thetas.device)
-            for key in (k for k in state if k.startswith("last_")):
-                last[key[len("last_"):]] = state[key].to(totals.device)
+            self._fill(state, totals, thetas, last)
         log.info("test phase: resuming the inference pass after episode %d (%s)", saved.episode, self.path)
         return saved
 
@@ -528,20 +537,10 @@ class _ScoringState:
                         thetas: torch.Tensor) -> tuple[int, TensorDict]:
         """Put the saved rollout back into ``env`` (freshly reset) and the scoring; return (episodes done,
         the tensordict to go on from), or (0, ``td``) where nothing of this run was saved."""
-        if not self.path.is_file():
+        state = self._load("rollout", "rolling out from episode 1")
+        if state is None:
             return 0, td
-        try:
-            state = torch.load(self.path, map_location="cpu", weights_only=True)
-            ok = state["fingerprint"] == self.fingerprint and "rollout" in state
-        except Exception as error:  # noqa: BLE001 - any damage: the file is only a shortcut, start again
-            log.warning("test phase state %s cannot be read (%s): rolling out from episode 1", self.path, error)
-            return 0, td
-        if not ok:
-            log.warning("test phase state %s holds no rollout of this run: rolling out from episode 1", self.path)
-            return 0, td
-        done, saved = int(state["episodes_done"]), state["rollout"]
-        totals[:, :done] = state["totals"].to(totals.device)
-        thetas[:, :done] = state["thetas"].to(thetas.device)
+        done, saved = self._fill(state, totals, thetas, None), state["rollout"]
         env.base_env.restore(saved["env"])
         env.transform.restore(saved["transform"])
         log.info("test phase: resuming the rollout after episode %d (%s)", done, self.path)
