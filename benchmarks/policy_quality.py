@@ -31,7 +31,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rp_torchrl.game import GameSpec, episode_return, gathering_mdp, theta_grid  # noqa: E402
-from rp_torchrl.game.tables import best_responses, cached, default_cache_dir  # noqa: E402
+from rp_torchrl.files import default_cache_dir  # noqa: E402
+from rp_torchrl.game.tables import best_responses, cached  # noqa: E402
 from rp_torchrl.policies import TypeConditionedPolicy  # noqa: E402
 
 

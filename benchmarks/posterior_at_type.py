@@ -18,7 +18,7 @@ import torch
 
 from rp_torchrl.game import GameSpec, gathering_mdp, policy_probs, soft_bellman_policy
 from rp_torchrl.game.sampling import PartnerSampler
-from rp_torchrl.game.tables import default_cache_dir
+from rp_torchrl.files import default_cache_dir
 from rp_torchrl.inference import BayesInference, MCEIRLInference
 from rp_torchrl.policies import RiskPoolPolicy, credible_order, nearest_grid_index
 

@@ -13,6 +13,11 @@ from pathlib import Path
 from typing import BinaryIO, Callable
 
 
+def default_cache_dir() -> Path:
+    """Where computed tables and built kernels are kept: ``$RP_TORCHRL_CACHE``, else ``~/.cache/rp_torchrl``."""
+    return Path(os.environ.get("RP_TORCHRL_CACHE", Path.home() / ".cache" / "rp_torchrl"))
+
+
 def atomic_write(path: str | Path, write: Callable[[BinaryIO], object]) -> Path:
     """``write(f)`` into a temporary file beside ``path``, then flush, fsync and rename it over ``path``."""
     path = Path(path)

@@ -28,9 +28,14 @@ from typing import Callable
 
 import torch
 
+from . import native
 from .kernels import joint_reward, single_agent_kernel, start_distribution
 from .soft_bellman import soft_bellman_policy
 from .spec import GameSpec
+
+
+# MDPs per call of the compiled G loop (rp_torchrl.game.native): enough blocks of pairs for every thread
+NATIVE_CHUNK = 1024
 
 
 class TabularMDP:
@@ -245,17 +250,38 @@ class FactoredMDP(TabularMDP):
         n = _grid_side(C)
         reward = (self.reward if reward is None else reward).to(torch.float64)
         out = torch.empty(B, dtype=torch.float64, device=pi.device)
+        if native.enabled() and pi.device.type == "cpu":
+            chunk = max(chunk, NATIVE_CHUNK)  # the compiled loop keeps its own blocks in cache
         for lo in range(0, B, chunk):
             hi = min(lo + chunk, B)
             wx = stencil_weights(self.partner_kernel[lo:hi], n).permute(0, 2, 1)[:, :, None]  # (5, x, 1, b)
-            # y's kernel given x's cell, P_pi[(x, y), y'] = sum_a pi P[a, y, y'], as stencil weights (5, x, y, b)
-            y_rows = torch.einsum("bxya,ayz->bxyz", pi[lo:hi].reshape(hi - lo, C, C, -1).to(torch.float64),
-                                  self.agent_kernel)
-            wy = (discount * stencil_weights(y_rows, n)).permute(0, 2, 3, 1).contiguous()
+            wy = discount * self._agent_stencil(pi[lo:hi])
             r = _xyb(reward[lo:hi], C)
-            v, _ = _backward_sums(r, wx.contiguous(), steps, n, lambda u, out: _stencil_y(wy, u, r, n, out), y_pad=n)
+            v = native.backward_sums(r, wx, wy, steps, n)  # the same bits as the torch loop, or None
+            if v is None:
+                v, _ = _backward_sums(r, wx.contiguous(), steps, n, lambda u, out: _stencil_y(wy, u, r, n, out),
+                                      y_pad=n)
             out[lo:hi] = (_xyb(self.start[lo:hi].to(torch.float64), C) * v).sum((0, 1))
         return out
+
+    def _agent_stencil(self, pi: torch.Tensor) -> torch.Tensor:
+        """y's kernel given x's cell, ``P_pi[(x, y), y'] = sum_a pi[(x, y), a] P[a, y, y']``, as stencil weights
+        (5, x, y, b) for policies ``pi`` (b, S, A).
+
+        A deterministic table (one-hot ``pi``, as every evaluated table of y is) picks its action's row:
+        a gather from the kernel's own stencil weights, which is what the sum over actions gives (the
+        other terms add exact zeros), so both ways give the same bits.
+        """
+        b, C = pi.shape[0], self.num_cells
+        n = _grid_side(C)
+        top, action = pi.max(-1)
+        if bool((top == 1).all()):
+            agent = stencil_weights(self.agent_kernel, n).to(torch.float64)  # (5, A, C): P[a, y, y + o_j]
+            cells = torch.arange(C, device=pi.device)
+            index = (action.reshape(b, C, C) * C + cells).permute(1, 2, 0)  # (x, y, b): a(x, y) * C + y
+            return agent.reshape(5, -1)[:, index]
+        y_rows = torch.einsum("bxya,ayz->bxyz", pi.reshape(b, C, C, -1).to(torch.float64), self.agent_kernel)
+        return stencil_weights(y_rows, n).permute(0, 2, 3, 1).contiguous()
 
     def shared_policy_sums(self, tables: torch.Tensor, steps: int, *, discount: float = 1.0,
                            reward: Callable[[int], torch.Tensor] | None = None, chunk: int = 96,

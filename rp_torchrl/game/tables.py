@@ -379,11 +379,6 @@ def _rows(br: BestResponse, rows: torch.Tensor) -> BestResponse:
 
 
 # ---------------------------------------------------------------------- cache
-def default_cache_dir() -> Path:
-    return Path(os.environ.get("RP_TORCHRL_CACHE", Path.home() / ".cache" / "rp_torchrl"))
-
-
-@functools.lru_cache(maxsize=1)
 @functools.lru_cache(maxsize=1)
 def code_version() -> str:
     """sha256 of the code of ``rp_torchrl/game/`` (every table depends on it): part of every cache key,
@@ -394,11 +389,15 @@ def code_version() -> str:
 
 
 def code_digest(folder: Path) -> str:
-    """sha256 of the syntax trees (docstrings removed) of the ``*.py`` files of ``folder``, 16 hex digits."""
+    """sha256 of the syntax trees (docstrings removed) of the ``*.py`` files of ``folder`` and of its C
+    sources (``*.c``, as text: the compiled loop of :mod:`rp_torchrl.game.native`), 16 hex digits."""
     h = hashlib.sha256()
     for path in sorted(Path(folder).glob("*.py")):
         h.update(path.name.encode())
         h.update(ast.dump(_without_docstrings(ast.parse(path.read_bytes())), include_attributes=False).encode())
+    for path in sorted(Path(folder).glob("*.c")):
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
     return h.hexdigest()[:16]
 
 

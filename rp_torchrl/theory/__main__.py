@@ -16,7 +16,7 @@ import torch
 
 from ..files import atomic_write_bytes
 from ..game import GameSpec
-from ..game.tables import default_cache_dir
+from ..files import default_cache_dir
 from .summary import compute, finite
 
 

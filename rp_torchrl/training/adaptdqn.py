@@ -38,10 +38,10 @@ from torchrl.envs import TransformedEnv
 from torchrl.objectives import DQNLoss, SoftUpdate
 
 from ..envs import GatheringEnv, GridTheta, ThetaTransform
-from ..files import atomic_write
+from ..files import atomic_write, default_cache_dir
 from ..stop import Interrupted
 from ..game.spec import GameSpec, grid_points_per_side, theta_grid
-from ..game.tables import best_responses, default_cache_dir
+from ..game.tables import best_responses
 from ..inference.base import OracleInference
 from ..policies.dqn import (CHECKPOINT_FORMAT, AdaptDQNPolicy, architecture, check_architecture, check_game,
                   load_checkpoint_file, make_exploration_policy, make_q_network, make_qvalue_actor)

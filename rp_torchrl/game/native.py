@@ -1,0 +1,148 @@
+"""The G stencil loop compiled from C (``stencil.c``), built on first use with the system's C compiler.
+
+Why C: G of a (type, table) pair is 500 steps of two 5-point stencils (~6k multiply-adds a step).
+As torch ops a step is ten calls that each stream the whole batch through memory (about 1.5 G
+multiply-adds a second on one core, see docs/performance.md); ``torch.compile`` fused them to about
+twice that. The C loop keeps a block of 32 pairs in the core's cache for all 500 steps and runs the
+multiply-adds as 512-bit vector instructions: about four times the torch loop, with the same bits
+(``stencil.c`` says why). AdaptDQN's every-episode test phase solves over a million such pairs.
+
+Nothing depends on it: where no compiler is found, the build fails, the tensors are not float64 on
+the CPU, or ``RP_TORCHRL_NATIVE=0`` is set, :func:`backward_sums` returns None and the caller runs
+its torch loop (a warning says why once). The library is built once per source, compiler and CPU
+into ``$RP_TORCHRL_CACHE/native`` (default ``~/.cache/rp_torchrl/native``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import torch
+
+from ..files import default_cache_dir
+
+log = logging.getLogger("rp_torchrl")
+
+SOURCE = Path(__file__).with_name("stencil.c")
+# -march=native: the host's vector width (hence the CPU in the library's key); no -ffast-math, and
+# -ffp-contract=off so that the only fused multiply-adds are the explicit fma() calls
+FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-ffp-contract=off", "-std=c99", "-shared", "-fPIC")
+ENV_SWITCH = "RP_TORCHRL_NATIVE"
+
+
+def enabled() -> bool:
+    """Whether the compiled loop may be used: ``RP_TORCHRL_NATIVE`` unset or not ``0``."""
+    return os.environ.get(ENV_SWITCH, "1") != "0"
+
+
+@functools.lru_cache(maxsize=1)
+def library() -> ctypes.CDLL | None:
+    """The compiled ``stencil.c``, built if needed; None (and one warning) where it cannot be built."""
+    try:
+        return _load()
+    except (OSError, subprocess.SubprocessError, RuntimeError) as error:
+        log.warning("the compiled G loop is not available (%s); using the torch loop (same values, slower)",
+                    error)
+        return None
+
+
+def _compiler() -> str:
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    raise RuntimeError("no C compiler found (set CC, or install gcc or clang)")
+
+
+def _cpu_identity() -> str:
+    """What -march=native compiles for: the CPU's model and feature flags where the OS says."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        return "\n".join(sorted({line for line in lines if line.startswith(("model name", "flags"))}))
+    except OSError:
+        return f"{platform.machine()} {platform.processor()}"
+
+
+def _load() -> ctypes.CDLL:
+    cc = _compiler()
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(b"\0".join([source, " ".join(FLAGS).encode(), version.encode(),
+                                     _cpu_identity().encode()])).hexdigest()[:16]
+    folder = default_cache_dir() / "native"
+    target = folder / f"stencil-{key}.so"
+    if not target.exists():
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=folder) as tmp:  # built aside, then renamed: atomic
+            built = Path(tmp) / target.name
+            done = subprocess.run([cc, *FLAGS, str(SOURCE), "-o", str(built), "-lm"], capture_output=True,
+                                  text=True, timeout=120)
+            if done.returncode != 0:
+                raise RuntimeError(f"{Path(cc).name} failed: {done.stderr.strip()[-500:]}")
+            os.replace(built, target)
+    lib = ctypes.CDLL(str(target))
+    lib.stencil_lanes.restype = ctypes.c_int
+    lib.backward_sums.restype = ctypes.c_int
+    lib.backward_sums.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 6
+    return lib
+
+
+@functools.lru_cache(maxsize=8)
+def _neighbourhood(n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The stencil offsets (5,) int64 and ``valid[j, c]`` (5, C) uint8: whether ``c + o_j`` is c's neighbour
+    (the mask of :func:`rp_torchrl.game.mdp.stencil_weights`)."""
+    C = n * n
+    offsets = (0, -n, -1, 1, n)
+    cells = torch.arange(C)
+    valid = torch.stack([((cells + o >= 0) & (cells + o < C) & (((cells + o) // n == cells // n) | (o % n == 0)))
+                         for o in offsets]).to(torch.uint8)
+    return torch.tensor(offsets, dtype=torch.int64), valid.contiguous()
+
+
+def backward_sums(r: torch.Tensor, wx: torch.Tensor, wy: torch.Tensor, steps: int, n: int) -> torch.Tensor | None:
+    """``V_T`` of ``V_1 = r``, ``V_{t+1} = r + sum_j wy[j] u[x, y + o_j]`` with ``u = sum_j wx[j] V_t[x + o_j]``,
+    (C, C, b), or None where the compiled loop is not available (the caller then runs its torch loop).
+
+    ``r`` (C, C, b) on ``s = (x, y)``, ``wx`` (5, C, 1, b) or (5, C, b), ``wy`` (5, C, C, b): the layout of
+    :meth:`~rp_torchrl.game.mdp.FactoredMDP.discounted_sums`, pairs innermost. Blocks of pairs run on
+    torch's thread count.
+    """
+    if not enabled() or r.device.type != "cpu" or r.dtype != torch.float64:
+        return None
+    lib = library()
+    if lib is None:
+        return None
+    C, b = r.shape[0], r.shape[-1]
+    lanes = lib.stencil_lanes()
+    blocks = -(-b // lanes)
+    pad = blocks * lanes - b  # zero lanes: zero weights and rewards, a zero result, dropped below
+
+    def laid_out(t: torch.Tensor, lead: int) -> torch.Tensor:
+        """(..., b) -> (blocks, ..., lanes), contiguous; ``lead`` dims before the pair axis."""
+        t = torch.nn.functional.pad(t.to(torch.float64), (0, pad))
+        return t.reshape(*t.shape[:-1], blocks, lanes).movedim(lead, 0).contiguous()
+
+    WX, WY, R = laid_out(wx.reshape(5, C, b), 2), laid_out(wy, 3), laid_out(r, 2)
+    V = torch.empty_like(R)
+    offsets, valid = _neighbourhood(n)
+    pointers = [ctypes.c_void_p(t.data_ptr()) for t in (WX, WY, R, V, offsets, valid)]
+    threads = max(1, min(torch.get_num_threads(), blocks))
+    bounds = [blocks * i // threads for i in range(threads + 1)]
+
+    def run(i: int) -> int:
+        return lib.backward_sums(bounds[i], bounds[i + 1], n, steps, *pointers)
+
+    with ThreadPoolExecutor(threads) as pool:
+        status = list(pool.map(run, range(threads)))
+    if any(status):
+        raise MemoryError("the compiled G loop could not allocate its scratch buffer")
+    return V.movedim(0, 2).reshape(C, C, blocks * lanes)[..., :b]

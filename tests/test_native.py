@@ -1,0 +1,80 @@
+"""The compiled G loop (rp_torchrl.game.native) gives the torch loop's bits, and nothing needs it."""
+
+import logging
+import shutil
+
+import pytest
+import torch
+
+from rp_torchrl.game import GameSpec, gathering_mdp, native, theta_grid
+from rp_torchrl.game.solvers import policy_probs
+
+FMA_CPU = torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512")
+
+
+def _both(monkeypatch, compute):
+    """``compute()`` with the compiled loop, then with the torch loop only."""
+    monkeypatch.delenv(native.ENV_SWITCH, raising=False)
+    fast = compute()
+    monkeypatch.setenv(native.ENV_SWITCH, "0")
+    return fast, compute()
+
+
+@pytest.fixture(scope="module")
+def pairs():
+    """37 (type, table) pairs (not a multiple of the loop's 32 lanes) on the paper's game, tables of mixed actions."""
+    spec = GameSpec(horizon=120)
+    g = torch.Generator().manual_seed(3)
+    types = torch.randint(0, 441, (37,), generator=g)
+    tables = torch.randint(0, 5, (37, spec.num_states), generator=g)
+    return spec, gathering_mdp(theta_grid(0.1)[types], spec), tables
+
+
+def test_the_library_is_built_where_a_compiler_is():
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        pytest.skip("no C compiler on this machine: the torch loop runs")
+    assert native.library() is not None  # the fast path must not silently vanish where it can be built
+
+
+@pytest.mark.skipif(not FMA_CPU, reason="torch's addcmul fuses multiply-adds only with AVX2 / AVX-512")
+@pytest.mark.parametrize("kind", ["tables", "stochastic", "discounted"])
+def test_compiled_loop_gives_the_torch_loops_bits(monkeypatch, pairs, kind):
+    if native.library() is None:
+        pytest.skip("the compiled loop cannot be built here")
+    spec, mdps, tables = pairs
+    pi = policy_probs(tables, 5)
+    if kind == "stochastic":
+        pi = torch.softmax(torch.randn(pi.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64), -1)
+    discount = 0.99 if kind == "discounted" else 1.0
+    fast, slow = _both(monkeypatch, lambda: mdps.discounted_sums(pi, spec.horizon, discount=discount))
+    assert torch.equal(fast, slow)
+    # and both are the dense forward propagation's G, to round-off
+    if kind == "tables":
+        torch.testing.assert_close(fast, mdps.episode_totals_reference(pi, spec.horizon), rtol=0, atol=1e-10)
+
+
+def test_without_the_library_the_torch_loop_runs(monkeypatch, caplog, pairs):
+    """A missing or failing compiler: one warning, and the same G from the torch loop."""
+    spec, mdps, tables = pairs
+    pi = policy_probs(tables[:5], 5)
+    expected = mdps.select(torch.arange(5)).episode_totals_reference(pi, spec.horizon)
+    monkeypatch.setattr(native, "_compiler", lambda: "/bin/false")
+    monkeypatch.setattr(native, "_cpu_identity", lambda: "a CPU no library was built for")
+    native.library.cache_clear()
+    try:
+        with caplog.at_level(logging.WARNING, logger="rp_torchrl"):
+            G = mdps.select(torch.arange(5)).discounted_sums(pi, spec.horizon)
+        assert native.library() is None
+        assert "compiled G loop is not available" in caplog.text
+        torch.testing.assert_close(G, expected, rtol=0, atol=1e-10)
+    finally:
+        native.library.cache_clear()
+
+
+def test_switched_off_or_off_the_cpu_it_declines(monkeypatch):
+    r = torch.zeros(25, 25, 3, dtype=torch.float64)
+    w = torch.zeros(5, 25, 25, 3, dtype=torch.float64)
+    monkeypatch.setenv(native.ENV_SWITCH, "0")
+    assert native.backward_sums(r, w[:, :, :1], w, 10, 5) is None
+    monkeypatch.delenv(native.ENV_SWITCH)
+    assert native.backward_sums(r.float(), w[:, :, :1].float(), w.float(), 10, 5) is None  # float32: not its loop
