@@ -29,12 +29,12 @@ SWEEP: tuple[tuple[str, str, tuple[str, ...]], ...] = (
      ("-m", "algo=adaptpool_1,adaptpool_0.25,rand,fixedmm,fixedbest,oracle", "hydra.sweep.dir={out}/main")),
     ("posterior-aware pools", "posterior",
      ("-m", "algo=adaptpool_risk,adaptpool_minimax", "hydra.sweep.dir={out}/posterior")),
-    # AdaptDQN's table changes at most episodes of a run, so G of every episode is a fresh propagation
-    # per partner: its runs score the ~50 log-spaced episodes (bench section "protocol" times all 1000)
+    # every episode scored, AdaptDQN's too: its table changes at most episodes of a run, so its scoring
+    # solves G for ~1.6 M distinct (type, table) pairs (the compiled loop of rp_torchrl.game.native)
     ("AdaptDQN: training and test phase (MCE-IRL)", "dqn/0_adaptdqn",
-     ("algo=adaptdqn", "eval.score_episodes=log", "hydra.run.dir={out}/dqn/0_adaptdqn")),
+     ("algo=adaptdqn", "hydra.run.dir={out}/dqn/0_adaptdqn")),
     ("AdaptDQN: test phase (Bayes posterior mean)", "dqn/1_adaptdqn_bayes",
-     ("algo=adaptdqn", "inference=bayes", "eval.score_episodes=log",
+     ("algo=adaptdqn", "inference=bayes",
       "algo.train.checkpoint={out}/dqn/0_adaptdqn/checkpoint.pt", "hydra.run.dir={out}/dqn/1_adaptdqn_bayes")),
 )
 PAPER = ("eval=paper",)

@@ -6,6 +6,8 @@
 * FixedMM and FixedBest from an empty cache (best responses included), against the full 441 x 441
   J table they used to need, timed on a slice of types and scaled by pairs.
 * The best responses of the 441 types of Theta_0.1.
+* G of distinct (type, table) pairs, AdaptDQN's scoring (every table its own propagation): the compiled
+  loop of :mod:`rp_torchrl.game.native` against the torch loop it runs instead where it cannot be built.
 
 ``--quick`` shrinks each problem (the notes say to what); the reference slices are always timed in
 the same run, and the slices' values are checked against the fast path's (``extra``).
@@ -17,6 +19,7 @@ import tempfile
 
 import torch
 
+from ..game import native
 from ..game.mdp import gathering_mdp
 from ..game.solvers import best_response, policy_probs
 from ..game.spec import GameSpec, theta_grid
@@ -115,10 +118,30 @@ def _best_responses(ctx: BenchContext, spec: GameSpec, types: torch.Tensor) -> F
                        + (" (quick: Theta_0.2)" if ctx.quick else ""))
 
 
+def _g_pairs(ctx: BenchContext, spec: GameSpec) -> Figure:
+    """G of (type, table) pairs one by one (no shared table): random tables at random types of Theta_0.1."""
+    pairs = 64 if ctx.quick else 1024
+    g = torch.Generator().manual_seed(0)
+    mdps = gathering_mdp(theta_grid(0.1), spec).select(torch.randint(0, 441, (pairs,), generator=g))
+    pi = policy_probs(torch.randint(0, 5, (pairs, spec.num_states), generator=g), 5)
+    built = native.library() is not None  # built (or found) before the clock starts
+    seconds, fast = timed(lambda: mdps.discounted_sums(pi, spec.horizon))
+    with native.switched_off():
+        ref_seconds, slow = timed(lambda: mdps.discounted_sums(pi, spec.horizon))
+    return Figure(SECTION, "G of one (type, table) pair", 1e3 * seconds / pairs, "ms", "torch loop (before)",
+                  1e3 * ref_seconds / pairs,
+                  note=(f"{pairs} pairs, {ctx.threads} thread(s); "
+                        + ("compiled loop; " if built else "compiled loop NOT AVAILABLE here (both are the torch "
+                                                           "loop); ")
+                        + ("bit-identical to the torch loop" if torch.equal(fast, slow) else
+                           f"largest difference to the torch loop {float((fast - slow).abs().max()):.1e}")),
+                  extra={"pairs": pairs, "compiled": built, "identical": bool(torch.equal(fast, slow))})
+
+
 def figures(ctx: BenchContext) -> list[Figure]:
     if ctx.device.type != "cpu":
         return [Figure(SECTION, "skipped", 0.0, "s", note=f"the tables run on the CPU; device {ctx.device} not used")]
     spec = GameSpec()
     types = theta_grid(0.1)
     return [_best_responses(ctx, spec, theta_grid(0.2) if ctx.quick else types), _g_table(ctx, spec, types),
-            _fixed_picks(ctx, spec)]
+            _fixed_picks(ctx, spec), _g_pairs(ctx, spec)]

@@ -245,6 +245,8 @@ class FactoredMDP(TabularMDP):
 
         Layout (x, y, b): the MDP index is innermost, so each stencil term is one contiguous
         multiply-add over the whole chunk, and a shift of x or y is a slice of a zero-padded buffer.
+        On the CPU the loop runs compiled (:mod:`rp_torchrl.game.native`, the same bits) where the C
+        source can be built, else as torch ops (:func:`_backward_sums`).
         """
         B, C = pi.shape[0], self.num_cells
         n = _grid_side(C)

@@ -25,7 +25,9 @@ import shutil
 import subprocess
 import tempfile
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import torch
 
@@ -43,6 +45,20 @@ ENV_SWITCH = "RP_TORCHRL_NATIVE"
 def enabled() -> bool:
     """Whether the compiled loop may be used: ``RP_TORCHRL_NATIVE`` unset or not ``0``."""
     return os.environ.get(ENV_SWITCH, "1") != "0"
+
+
+@contextmanager
+def switched_off() -> Iterator[None]:
+    """The torch loops only, inside the block (the bench's baseline; ``RP_TORCHRL_NATIVE=0`` for a whole run)."""
+    before = os.environ.get(ENV_SWITCH)
+    os.environ[ENV_SWITCH] = "0"
+    try:
+        yield
+    finally:
+        if before is None:
+            del os.environ[ENV_SWITCH]
+        else:
+            os.environ[ENV_SWITCH] = before
 
 
 @functools.lru_cache(maxsize=1)
@@ -141,8 +157,11 @@ def backward_sums(r: torch.Tensor, wx: torch.Tensor, wy: torch.Tensor, steps: in
     def run(i: int) -> int:
         return lib.backward_sums(bounds[i], bounds[i + 1], n, steps, *pointers)
 
-    with ThreadPoolExecutor(threads) as pool:
-        status = list(pool.map(run, range(threads)))
+    if threads == 1:
+        status = [run(0)]
+    else:
+        with ThreadPoolExecutor(threads) as pool:
+            status = list(pool.map(run, range(threads)))
     if any(status):
         raise MemoryError("the compiled G loop could not allocate its scratch buffer")
     return V.movedim(0, 2).reshape(C, C, blocks * lanes)[..., :b]
