@@ -1,7 +1,10 @@
 """The compiled G loop (rp_torchrl.game.native) gives the torch loop's bits, and nothing needs it."""
 
 import logging
+import os
 import shutil
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -78,3 +81,26 @@ def test_switched_off_or_off_the_cpu_it_declines(monkeypatch):
     assert native.backward_sums(r, w[:, :, :1], w, 10, 5) is None
     monkeypatch.delenv(native.ENV_SWITCH)
     assert native.backward_sums(r.float(), w[:, :, :1].float(), w.float(), 10, 5) is None  # float32: not its loop
+
+
+def test_a_damaged_library_file_is_built_again(tmp_path):
+    """A file that is not a library where the built one should be (a disk fault, another tool's crash):
+    the next process builds it again and G comes out right. (In subprocesses: a process that has the
+    library loaded keeps its mapping whatever happens to the file.)"""
+    if native.library() is None:
+        pytest.skip("the compiled loop cannot be built here")
+    check = ("import torch; from rp_torchrl.game import GameSpec, gathering_mdp, native, theta_grid; "
+             "from rp_torchrl.game.solvers import policy_probs; spec = GameSpec(horizon=50); "
+             "m = gathering_mdp(theta_grid(1.0), spec); pi = policy_probs(torch.randint(0, 5, (9, 625)), 5); "
+             "assert native.library() is not None; "
+             "torch.testing.assert_close(m.discounted_sums(pi, 50), m.episode_totals_reference(pi, 50), "
+             "rtol=0, atol=1e-10)")
+    env = {**os.environ, "RP_TORCHRL_CACHE": str(tmp_path)}
+    env.pop(native.ENV_SWITCH, None)
+    for damage in (False, True):
+        if damage:
+            (built,) = (tmp_path / "native").glob("stencil-*.so")
+            built.write_bytes(b"not a shared object")
+        done = subprocess.run([sys.executable, "-c", check], env=env, capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr[-2000:]
+    assert built.read_bytes()[:4] == b"\x7fELF"  # built again

@@ -94,22 +94,31 @@ def _load() -> ctypes.CDLL:
     source = SOURCE.read_bytes()
     key = hashlib.sha256(b"\0".join([source, " ".join(FLAGS).encode(), version.encode(),
                                      _cpu_identity().encode()])).hexdigest()[:16]
-    folder = default_cache_dir() / "native"
-    target = folder / f"stencil-{key}.so"
+    target = default_cache_dir() / "native" / f"stencil-{key}.so"
     if not target.exists():
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=folder) as tmp:  # built aside, then renamed: atomic
-            built = Path(tmp) / target.name
-            done = subprocess.run([cc, *FLAGS, str(SOURCE), "-o", str(built), "-lm"], capture_output=True,
-                                  text=True, timeout=120)
-            if done.returncode != 0:
-                raise RuntimeError(f"{Path(cc).name} failed: {done.stderr.strip()[-500:]}")
-            os.replace(built, target)
-    lib = ctypes.CDLL(str(target))
+        _build(cc, target)
+    try:
+        lib = ctypes.CDLL(str(target))
+    except OSError:  # a damaged file where the library should be: built again, once
+        target.unlink(missing_ok=True)
+        _build(cc, target)
+        lib = ctypes.CDLL(str(target))
     lib.stencil_lanes.restype = ctypes.c_int
     lib.backward_sums.restype = ctypes.c_int
     lib.backward_sums.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 6
     return lib
+
+
+def _build(cc: str, target: Path) -> None:
+    """Compile ``stencil.c`` into ``target``: built aside in the same folder, then renamed (atomic)."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
+        built = Path(tmp) / target.name
+        done = subprocess.run([cc, *FLAGS, str(SOURCE), "-o", str(built), "-lm"], capture_output=True, text=True,
+                              timeout=120)
+        if done.returncode != 0:
+            raise RuntimeError(f"{Path(cc).name} failed: {done.stderr.strip()[-500:]}")
+        os.replace(built, target)
 
 
 @functools.lru_cache(maxsize=8)
