@@ -1,9 +1,9 @@
 """Regret of agent y's policies against partners beyond the inference's model (docs/partners.md).
 
 For each partner population (x's true policy tables: rp_torchrl.game.partners) and each agent (a
-policy with its inference module), the exact protocol (:func:`rp_torchrl.evaluation.run_protocol`, every
-episode scored; a switching partner per segment), the regret measured against the best response to x's
-*true* table.
+policy with its inference module), the exact protocol (:func:`rp_torchrl.evaluation.run_protocol`: the
+inference runs through every episode, the reported episodes are scored, a switching partner per segment),
+the regret measured against the best response to x's *true* table.
 Printed (and written as JSON): the worst case over the test types and the mean of the run-mean regret
 at the chosen episodes.
 
@@ -27,7 +27,7 @@ from rp_torchrl.evaluation import EvalConfig, run_protocol  # noqa: E402
 from rp_torchrl.game import GameSpec  # noqa: E402
 from rp_torchrl.game.partners import (EpsilonOptimalPartner, OffGridPartner, SoftBellmanPartner,  # noqa: E402
                                       SwitchingPartner)
-from rp_torchrl.game.tables import default_cache_dir  # noqa: E402
+from rp_torchrl.files import default_cache_dir  # noqa: E402
 from rp_torchrl.inference import BayesInference, FixedInference, MCEIRLInference, OracleInference  # noqa: E402
 from rp_torchrl.inference.bayes_tau import BayesTauInference  # noqa: E402
 from rp_torchrl.policies import BestResponsePolicy, PoolPolicy  # noqa: E402
@@ -62,9 +62,12 @@ def agents(spec: GameSpec, cache_dir, hazard: float, adaptdqn: Path | None = Non
                                      lambda: MCEIRLInference(spec)),
         "adaptpool_risk + bayes": (risk, lambda: BayesInference(spec)),
         "adaptpool_risk + bayes_tau": (risk, lambda: BayesTauInference(spec)),
-        f"adaptpool_risk + bayes_tau (hazard {hazard})": (risk, lambda: BayesTauInference(spec, hazard=hazard)),
+        HAZARD_AGENT.format(hazard=hazard): (risk, lambda: BayesTauInference(spec, hazard=hazard)),
         "Oracle (true theta, model's pi*)": (BestResponsePolicy(spec), lambda: OracleInference(spec)),
     }
+
+
+HAZARD_AGENT = "adaptpool_risk + bayes_tau (hazard {hazard})"  # forgets: run on the switching population only
 
 
 def regret_figures(regret: torch.Tensor, episodes: list[int], n_resamples: int = 9999) -> dict:
@@ -72,14 +75,16 @@ def regret_figures(regret: torch.Tensor, episodes: list[int], n_resamples: int =
     the report's 95% percentile-bootstrap interval over runs (:func:`rp_torchrl.report.bootstrap_over_runs`)."""
     blocks = regret[:, :, [e - 1 for e in episodes]].permute(2, 0, 1).numpy()  # (episodes, K, R)
     estimates = bootstrap_over_runs(blocks, n_resamples=n_resamples)
+    worst_type = blocks.mean(-1).argmax(-1)  # (episodes,) the test type of the worst run-mean regret
     return {str(e): {"worst": est["max"].point, "worst_ci": [est["max"].low, est["max"].high],
-                     "mean": est["mean"].point, "mean_ci": [est["mean"].low, est["mean"].high]}
-            for e, est in zip(episodes, estimates)}
+                     "mean": est["mean"].point, "mean_ci": [est["mean"].low, est["mean"].high],
+                     "worst_type": int(k)}
+            for e, est, k in zip(episodes, estimates, worst_type)}
 
 
 def markdown(results: dict, episode: int) -> str:
     """One table: agents by populations, ``worst / mean`` regret at ``episode``."""
-    names = list(next(iter(results.values())))
+    names = list(dict.fromkeys(name for r in results.values() for name in r))  # every agent, first-seen order
     lines = [f"| agent (episode {episode}: worst [95% CI] / mean [95% CI]) | " + " | ".join(results) + " |",
              "| --- |" + " ---: |" * len(results)]
 
@@ -88,7 +93,7 @@ def markdown(results: dict, episode: int) -> str:
         return f"{v['worst']:.1f} [{wl:.1f}, {wh:.1f}] / {v['mean']:.1f} [{ml:.1f}, {mh:.1f}]"
 
     for agent in names:
-        cells = [cell(r[agent][str(episode)]) for r in results.values()]
+        cells = [cell(r[agent][str(episode)]) if agent in r else "not run" for r in results.values()]
         lines.append(f"| {agent} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -104,6 +109,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", type=Path, default=Path("outputs/partners.json"))
+    parser.add_argument("--populations", nargs="+", default=None,
+                        help="run only these populations (their labels, e.g. 'tau 0.1' 'off-grid'); default: all")
     parser.add_argument("--adaptdqn-checkpoint", type=Path, default=None,
                         help="a trained AdaptDQN checkpoint.pt: adds AdaptDQN + MCE-IRL to the agents")
     args = parser.parse_args()
@@ -112,21 +119,42 @@ def main() -> None:
     started = time.perf_counter()
     table = agents(spec, cache_dir, args.hazard, args.adaptdqn_checkpoint)
     results = {}
-    for label, partner in populations(args.switch_episode).items():
+
+    def write(seconds: float) -> None:
+        """The figures so far, as JSON (rewritten after each population, so a long run keeps what it measured)."""
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.out.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"protocol": {"type_step": args.type_step, "runs": args.runs,
+                                                "episodes": args.episodes, "seed": args.seed,
+                                                "switch_episode": args.switch_episode, "hazard": args.hazard,
+                                                "adaptdqn_checkpoint": str(args.adaptdqn_checkpoint)},
+                                   "seconds": round(seconds, 1), "regret": results}, indent=2))
+        tmp.replace(args.out)
+
+    chosen = populations(args.switch_episode)
+    unknown = set(args.populations or ()) - set(chosen)
+    if unknown:
+        parser.error(f"--populations: unknown {sorted(unknown)}; choose from {list(chosen)}")
+    for label, partner in chosen.items():
+        if args.populations and label not in args.populations:
+            continue
         results[label] = {}
         for name, (policy, make_inference) in table.items():
-            protocol = EvalConfig(type_step=args.type_step, runs=args.runs, episodes=args.episodes)
+            if name == HAZARD_AGENT.format(hazard=args.hazard) and not isinstance(partner, SwitchingPartner):
+                continue  # forgetting is for partners that change type
+            # only the reported episodes are scored: the inference runs through every episode either way
+            protocol = EvalConfig(type_step=args.type_step, runs=args.runs, episodes=args.episodes,
+                                  score_episodes=args.report)
+            run_started = time.perf_counter()
             res = run_protocol(policy, make_inference(), spec, protocol, seed=args.seed, cache_dir=cache_dir,
                                partner=partner)
             results[label][name] = regret_figures(res.regret, args.report)
             print(f"{label:>16} | {name:<45} | " + " | ".join(
-                f"ep {e}: {v['worst']:7.2f} / {v['mean']:6.2f}" for e, v in results[label][name].items()), flush=True)
+                f"ep {e}: {v['worst']:7.2f} / {v['mean']:6.2f}" for e, v in results[label][name].items())
+                + f" | {time.perf_counter() - run_started:.0f} s", flush=True)
+        write(time.perf_counter() - started)
     seconds = time.perf_counter() - started
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"protocol": {"type_step": args.type_step, "runs": args.runs,
-                                                 "episodes": args.episodes, "seed": args.seed,
-                                                 "switch_episode": args.switch_episode, "hazard": args.hazard},
-                                    "seconds": round(seconds, 1), "regret": results}, indent=2))
+    write(seconds)
     for e in args.report:
         print("\n" + markdown(results, e))
     print(f"\n{seconds:.0f} s; written to {args.out}")
