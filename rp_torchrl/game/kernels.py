@@ -49,6 +49,20 @@ def single_agent_kernel(spec: GameSpec, dtype=torch.float64, device=None) -> tor
     return _kernel(spec.size, spec.move_success).to(dtype=dtype, device=device, copy=True)
 
 
+def stencil_offsets(n: int) -> tuple[int, ...]:
+    """Flat-index offsets of a cell's 5-point neighbourhood on an n x n grid: itself, up, left, right, down."""
+    return (0, -n, -1, 1, n)
+
+
+def neighbour_mask(n: int, device=None) -> torch.Tensor:
+    """``mask[j, c]``: whether ``c + o_j`` (:func:`stencil_offsets`) is ``c`` itself or one of its grid
+    neighbours, (5, n * n) bool (a step left from a row's first cell is not)."""
+    C = n * n
+    cells = torch.arange(C, device=device)
+    return torch.stack([(cells + o >= 0) & (cells + o < C) & (((cells + o) // n == cells // n) | (o % n == 0))
+                        for o in stencil_offsets(n)])
+
+
 def cell_features(spec: GameSpec, dtype=torch.float64, device=None) -> torch.Tensor:
     """Features ``phi(c) = ([c == fruit_1], [c == fruit_2])`` of every cell, shape (C, 2)."""
     phi = torch.zeros(spec.num_cells, 2, dtype=dtype, device=device)

@@ -29,7 +29,7 @@ from typing import Callable
 import torch
 
 from . import native
-from .kernels import joint_reward, single_agent_kernel, start_distribution
+from .kernels import joint_reward, neighbour_mask, single_agent_kernel, start_distribution, stencil_offsets
 from .soft_bellman import soft_bellman_policy
 from .spec import GameSpec
 
@@ -369,22 +369,13 @@ def _grid_side(C: int) -> int | None:
     return n if n * n == C else None
 
 
-def stencil_offsets(n: int) -> tuple[int, ...]:
-    """Flat-index offsets of a cell's 5-point neighbourhood on an n x n grid: itself, up, left, right, down."""
-    return (0, -n, -1, 1, n)
-
-
 def stencil_weights(M: torch.Tensor, n: int) -> torch.Tensor:
     """``W[j, ..., c] = M[..., c, c + o_j]`` for the 5 offsets ``o_j`` of :func:`stencil_offsets`,
     zero where ``c + o_j`` is not ``c`` or one of its grid neighbours; ``M`` (..., C, C) -> (5, ..., C)."""
     C = n * n
     cells = torch.arange(C, device=M.device)
-    out = []
-    for o in stencil_offsets(n):
-        target = cells + o
-        ok = (target >= 0) & (target < C) & ((target // n == cells // n) | (o % n == 0))
-        out.append(M[..., cells, target.clamp(0, C - 1)] * ok)
-    return torch.stack(out)
+    mask = neighbour_mask(n, M.device)
+    return torch.stack([M[..., cells, (cells + o).clamp(0, C - 1)] * mask[j] for j, o in enumerate(stencil_offsets(n))])
 
 
 def _covers(M: torch.Tensor, n: int) -> bool:

@@ -32,6 +32,7 @@ from typing import Iterator
 import torch
 
 from ..files import default_cache_dir
+from .kernels import neighbour_mask, stencil_offsets
 
 log = logging.getLogger("rp_torchrl")
 
@@ -123,14 +124,10 @@ def _build(cc: str, target: Path) -> None:
 
 @functools.lru_cache(maxsize=8)
 def _neighbourhood(n: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The stencil offsets (5,) int64 and ``valid[j, c]`` (5, C) uint8: whether ``c + o_j`` is c's neighbour
-    (the mask of :func:`rp_torchrl.game.mdp.stencil_weights`)."""
-    C = n * n
-    offsets = (0, -n, -1, 1, n)
-    cells = torch.arange(C)
-    valid = torch.stack([((cells + o >= 0) & (cells + o < C) & (((cells + o) // n == cells // n) | (o % n == 0)))
-                         for o in offsets]).to(torch.uint8)
-    return torch.tensor(offsets, dtype=torch.int64), valid.contiguous()
+    """The stencil offsets (5,) int64 and ``valid[j, c]`` (5, C) uint8, as the C loop reads them
+    (:func:`~rp_torchrl.game.kernels.neighbour_mask`)."""
+    return (torch.tensor(stencil_offsets(n), dtype=torch.int64),
+            neighbour_mask(n).to(torch.uint8).contiguous())
 
 
 def backward_sums(r: torch.Tensor, wx: torch.Tensor, wy: torch.Tensor, steps: int, n: int) -> torch.Tensor | None:
