@@ -8,10 +8,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from ..evaluation.results import CURVE_QUANTITIES, DEFAULT_REPORT_EPISODES, ProtocolResults
 from .runs import SweepRun
 from .statistics import DEFAULT_CONFIDENCE, DEFAULT_RESAMPLES, MEAN_REGRET, STATISTICS, Estimate, bootstrap_curves
+
+
+def example_run() -> SweepRun:
+    """A tiny run for the examples of this module: 2 types x 2 runs x 2 episodes of totals, optimum 3."""
+    types = torch.tensor([[1.0, -1.0], [-1.0, 1.0]], dtype=torch.float64)
+    totals = torch.tensor([[[1.0, 2.0], [3.0, 2.0]], [[0.0, 1.0], [2.0, 1.0]]], dtype=torch.float64)
+    results = ProtocolResults(types=types, totals=totals, thetas=torch.zeros(2, 2, 2, 2, dtype=torch.float64),
+                              optimal=torch.full((2,), 3.0, dtype=torch.float64))
+    return SweepRun(folder=Path("sweep/0_rand"), label="rand", algo="rand", inference="random", results=results)
 
 
 @dataclass
@@ -20,15 +30,7 @@ class RunSummary:
     regret against Oracle averaged over all (scored) episodes.
 
     Examples:
-        >>> import torch
-        >>> from rp_torchrl.evaluation.results import ProtocolResults
-        >>> types = torch.tensor([[1.0, -1.0], [-1.0, 1.0]], dtype=torch.float64)
-        >>> totals = torch.tensor([[[1.0, 2.0], [3.0, 2.0]], [[0.0, 1.0], [2.0, 1.0]]],
-        ...                       dtype=torch.float64)  # 2 types x 2 runs x 2 episodes
-        >>> results = ProtocolResults(types=types, totals=totals, thetas=torch.zeros(2, 2, 2, 2, dtype=torch.float64),
-        ...                           optimal=torch.full((2,), 3.0, dtype=torch.float64))
-        >>> run = SweepRun(folder=Path("sweep/0_rand"), label="rand", algo="rand", inference="random",
-        ...                results=results)
+        >>> run = example_run()  # 2 types x 2 runs x 2 episodes, Oracle's total 3 everywhere
         >>> summary = summarize_run(run, episodes=[1, 10], n_resamples=99)
         >>> list(summary.at_episode)  # episode 10 lies beyond the run's 2: its last one is reported
         [1, 2]
@@ -48,15 +50,7 @@ class SweepSummary:
     """What report.md and report.json say about a sweep.
 
     Examples:
-        >>> import torch
-        >>> from rp_torchrl.evaluation.results import ProtocolResults
-        >>> types = torch.tensor([[1.0, -1.0], [-1.0, 1.0]], dtype=torch.float64)
-        >>> totals = torch.tensor([[[1.0, 2.0], [3.0, 2.0]], [[0.0, 1.0], [2.0, 1.0]]],
-        ...                       dtype=torch.float64)  # 2 types x 2 runs x 2 episodes
-        >>> results = ProtocolResults(types=types, totals=totals, thetas=torch.zeros(2, 2, 2, 2, dtype=torch.float64),
-        ...                           optimal=torch.full((2,), 3.0, dtype=torch.float64))
-        >>> run = SweepRun(folder=Path("sweep/0_rand"), label="rand", algo="rand", inference="random",
-        ...                results=results)
+        >>> run = example_run()  # 2 types x 2 runs x 2 episodes, Oracle's total 3 everywhere
         >>> summary = summarize([run], "sweep", episodes=[1], n_resamples=99, incomplete=["1_oracle: failed"])
         >>> summary.sweep, summary.episodes, len(summary.runs), summary.n_resamples
         (PosixPath('sweep'), [1, 2], 1, 99)
