@@ -23,7 +23,7 @@ from ..game import native
 from ..game.mdp import gathering_mdp
 from ..game.solvers import best_response, policy_probs
 from ..game.spec import GameSpec, theta_grid
-from ..game.tables import best_responses, regret_picks, value_table
+from ..game.tables import best_responses, pair_returns, regret_picks, value_table
 from .core import BenchContext, Figure, timed
 
 SECTION = "tables"
@@ -71,7 +71,9 @@ def _g_table(ctx: BenchContext, spec: GameSpec, types: torch.Tensor) -> Figure:
     # exactness on the same MDPs (building them at another thread count moves x's soft-Bellman
     # policy by round-off, and G by up to ~1e-9 with it)
     mdps = _one_thread(lambda: gathering_mdp(slice_types, spec))
-    fast = _one_thread(lambda: mdps.shared_policy_sums(policies, spec.horizon))
+    K, P = len(slice_types), len(policies)
+    fast = _one_thread(lambda: pair_returns(mdps, torch.arange(K).repeat(P), torch.arange(P).repeat_interleave(K),
+                                            policies, spec.horizon).reshape(P, K).T)
     slow = torch.stack([mdps.episode_totals_reference(policy_probs(p.expand(len(slice_types), -1), 5), spec.horizon)
                         for p in policies], 1)
     error = float((fast - slow).abs().max())

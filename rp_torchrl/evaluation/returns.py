@@ -4,9 +4,8 @@ Along a protocol the same (type, stationary policy) pairs recur episode after ep
 has few members; a converged estimate stops changing the greedy table), so each distinct pair
 is solved once (:func:`rp_torchrl.game.episode_return`, exact) and looked up afterwards.
 
-A pool's members are solved per member for all the types that need it
-(:meth:`FactoredMDP.shared_policy_sums`, the arithmetic of :func:`rp_torchrl.game.tables.value_table`),
-so a protocol with the cached full table and one without give the same totals bit for bit.
+Every pair goes through :func:`rp_torchrl.game.tables.pair_returns`, the loop that builds the cached
+G tables, so a protocol with a pool's cached full table and one without give the same totals bit for bit.
 """
 
 from __future__ import annotations
@@ -17,8 +16,7 @@ import torch
 
 from ..game.kernels import kernel_canonical_actions
 from ..game.mdp import FactoredMDP
-from ..game.solvers import episode_return
-from ..game.tables import parallel_map
+from ..game.tables import pair_returns
 
 
 class ExpectedReturns:
@@ -40,37 +38,20 @@ class ExpectedReturns:
         torch.Size([2])
     """
 
-    def __init__(self, mdps: FactoredMDP, horizon: int, *, rows_per_batch: int = 512, full_table=None):
+    def __init__(self, mdps: FactoredMDP, horizon: int, *, full_table=None):
         """``full_table(candidates) -> (K, P)``, if given, supplies every candidate's G at once
         (e.g. from the disk cache) instead of solving the pairs as they come."""
-        self.mdps, self.horizon, self.rows_per_batch = mdps, horizon, rows_per_batch
+        self.mdps, self.horizon = mdps, horizon
         self.full_table = full_table
         self._by_table: dict[bytes, float] = {}  # digest of (type, canonical table) -> G
         self._canon: torch.Tensor | None = None  # (A, C) canonical action of each action at each cell
         self._by_candidate: torch.Tensor | None = None  # (K, P) dense memo, NaN = not yet solved
         self.solved = 0  # number of G evaluations so far (for logging)
 
-    def _solve(self, type_idx: torch.Tensor, tables: torch.Tensor) -> torch.Tensor:
-        out = []
-        for lo in range(0, len(type_idx), self.rows_per_batch):
-            sub = self.mdps.select(type_idx[lo : lo + self.rows_per_batch])
-            out.append(episode_return(sub, tables[lo : lo + self.rows_per_batch], self.horizon))
+    def _solve(self, type_idx: torch.Tensor, table_idx: torch.Tensor, tables: torch.Tensor) -> torch.Tensor:
+        """G of ``tables[table_idx[i]]`` at type ``type_idx[i]``: the pair loop of the G tables."""
         self.solved += len(type_idx)
-        return torch.cat(out) if out else torch.empty(0, dtype=torch.float64, device=tables.device)
-
-    def _solve_members(self, type_idx: torch.Tensor, member: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
-        """G of ``candidates[member[i]]`` at type ``type_idx[i]``: one call per member for all its types
-        (one torch thread, as :func:`~rp_torchrl.game.tables.value_table` computes its columns)."""
-        if not self.mdps.is_stencil:
-            return self._solve(type_idx, candidates[member])
-        out = torch.empty(len(type_idx), dtype=torch.float64, device=candidates.device)
-        groups = [(member == m).nonzero()[:, 0] for m in torch.unique(member)]
-        values = parallel_map(lambda rows: self.mdps.select(type_idx[rows]).shared_policy_sums(
-            candidates[member[rows[0]]][None], self.horizon)[:, 0], groups, threads=1)
-        for rows, v in zip(groups, values):
-            out[rows] = v
-        self.solved += len(type_idx)
-        return out
+        return pair_returns(self.mdps, type_idx, table_idx, tables, self.horizon)
 
     def of_tables(self, type_idx: torch.Tensor, tables: torch.Tensor) -> torch.Tensor:
         """G for rows (type index (N,), table (N, S)).
@@ -93,7 +74,7 @@ class ExpectedReturns:
                 missing[key] = i
         if missing:
             idx = torch.tensor(list(missing.values()), device=tables.device)
-            for key, value in zip(missing, self._solve(type_idx[idx], tables[idx]).tolist()):
+            for key, value in zip(missing, self._solve(type_idx[idx], idx, tables).tolist()):
                 self._by_table[key] = value
         return torch.tensor([self._by_table[key] for key in raw], dtype=torch.float64, device=tables.device)
 
@@ -110,6 +91,6 @@ class ExpectedReturns:
         todo = torch.isnan(values)
         if todo.any():
             pairs = torch.unique(torch.stack([type_idx[todo], choice[todo]], 1), dim=0)
-            memo[pairs[:, 0], pairs[:, 1]] = self._solve_members(pairs[:, 0], pairs[:, 1], candidates)
+            memo[pairs[:, 0], pairs[:, 1]] = self._solve(pairs[:, 0], pairs[:, 1], candidates)
             values = memo[type_idx, choice]
         return values

@@ -15,8 +15,9 @@ one-hot); ``s = x * C + y`` in the factored MDP.
 Each agent moves at most to a neighbouring cell, so in the factored MDP one step of either agent
 is a 5-point stencil (:func:`stencil_weights`). The episode totals G, and partial sums of J's
 series, are computed backwards with those stencils (:meth:`FactoredMDP.discounted_sums` for any
-(MDP, policy) pairs; :meth:`FactoredMDP.shared_policy_sums` for every MDP with each of a few
-deterministic tables, where y's step becomes a GEMM).
+(MDP, policy) pairs: every G of the project; :meth:`FactoredMDP.shared_policy_sums` for every MDP
+with each of a few deterministic tables, where y's step becomes a GEMM: the J bounds of the
+least-regret picks).
 """
 
 from __future__ import annotations

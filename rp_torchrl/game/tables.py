@@ -36,8 +36,8 @@ from typing import Callable, Iterator, NamedTuple
 import torch
 
 from ..files import atomic_write
-from .mdp import FactoredMDP, gathering_mdp
-from .solvers import TIE_TOL, BestResponse, best_response, first_argmin, policy_probs
+from .mdp import NATIVE_CHUNK, FactoredMDP, gathering_mdp
+from .solvers import TIE_TOL, BestResponse, best_response, episode_return, first_argmin, policy_probs
 from .spec import GameSpec, check_theta
 
 log = logging.getLogger(__name__)
@@ -75,9 +75,10 @@ def value_table(policies: torch.Tensor, thetas: torch.Tensor, spec: GameSpec, me
     """``table[k, p]``: J or G (``measure``) at type ``thetas[k]`` of the deterministic policy
     ``policies[p]`` (P, S), (K, P) float64, cached.
 
-    G: all K types of one policy at once (:meth:`FactoredMDP.shared_policy_sums`: y's step is one
-    GEMM per x-cell). J: exact linear solves (block-banded), each type's MDP built once. Columns
-    run on ``threads`` workers (default: torch's thread count), see :func:`parallel_map`.
+    G: every (type, policy) pair through :func:`pair_returns`, the one G loop of the project (so a
+    cached table and a protocol's own evaluation of a pair agree bit for bit), on ``threads`` torch
+    threads (default: torch's thread count). J: exact linear solves (block-banded), each type's MDP
+    built once, columns on ``threads`` workers of :func:`parallel_map`.
     """
     _check_measure(measure)
     thetas, policies = _types(thetas), policies.long().cpu()
@@ -85,15 +86,13 @@ def value_table(policies: torch.Tensor, thetas: torch.Tensor, spec: GameSpec, me
 
     def compute() -> torch.Tensor:
         mdps = gathering_mdp(thetas, spec)
-        workers = _threads(threads)
-        if measure == "G" and mdps.is_stencil and workers > 1:
-            # G's stencil steps are elementwise over (x, y, types): torch's own threads split each step of
-            # all K types at once faster than Python workers on separate columns (the GIL between short
-            # ops); the values are the same whatever the chunking (elementwise arithmetic per type)
-            columns = _columns_on_torch_threads(mdps, policies, spec, workers, progress)
-        else:
-            columns = parallel_map(lambda p: _column(mdps, policies[p], measure, spec), range(P), threads=threads,
-                                   progress=progress)
+        if measure == "G":  # pairs column by column, (P * K,) -> (K, P)
+            with torch_threads(_threads(threads)):
+                values = pair_returns(mdps, torch.arange(K).repeat(P), torch.arange(P).repeat_interleave(K),
+                                      policies, spec.horizon, on_rows=lambda pairs: _report(progress, pairs // K, P))
+            return values.reshape(P, K).T.contiguous()
+        columns = parallel_map(lambda p: _column(mdps, policies[p], spec), range(P), threads=threads,
+                               progress=progress)
         return torch.stack(columns, 1) if P else torch.empty(K, 0, dtype=torch.float64)
 
     return cached(f"{measure}_table", (spec.to_dict(), thetas, policies), compute, cache_dir=cache_dir,
@@ -141,12 +140,8 @@ def pick_min(scores: torch.Tensor, tie_tol: float = TIE_TOL) -> int:
     return int(first_argmin(scores.reshape(-1), tie_tol))
 
 
-def _column(mdps: FactoredMDP, table: torch.Tensor, measure: str, spec: GameSpec, solve_rows: int = 64) -> torch.Tensor:
-    """J or G of one deterministic table (S,) at every MDP of ``mdps``, (B,)."""
-    if measure == "G" and mdps.is_stencil:
-        return mdps.shared_policy_sums(table[None], spec.horizon)[:, 0]
-    if measure == "G":
-        return mdps.episode_totals(policy_probs(table.expand(mdps.batch_size, -1), mdps.num_actions), spec.horizon)
+def _column(mdps: FactoredMDP, table: torch.Tensor, spec: GameSpec, solve_rows: int = 64) -> torch.Tensor:
+    """J of one deterministic table (S,) at every MDP of ``mdps``, (B,): exact linear solves."""
     out = []
     for lo in range(0, mdps.batch_size, solve_rows):
         sub = mdps.select(torch.arange(lo, min(lo + solve_rows, mdps.batch_size)))
@@ -155,17 +150,33 @@ def _column(mdps: FactoredMDP, table: torch.Tensor, measure: str, spec: GameSpec
     return torch.cat(out)
 
 
-def _columns_on_torch_threads(mdps: FactoredMDP, policies: torch.Tensor, spec: GameSpec, threads: int,
-                              progress: Progress | None) -> list[torch.Tensor]:
-    """G of each table at every MDP, one table at a time for all MDPs in one chunk, on ``threads`` torch threads."""
+def pair_returns(mdps: FactoredMDP, mdp_idx: torch.Tensor, table_idx: torch.Tensor, tables: torch.Tensor,
+                 horizon: int, *, rows: int = NATIVE_CHUNK, on_rows: Callable[[int], None] | None = None
+                 ) -> torch.Tensor:
+    """``G[i]`` of the deterministic table ``tables[table_idx[i]]`` (P, S) in the MDP ``mdps[mdp_idx[i]]``,
+    (N,) float64: the exact H-step propagation (:func:`~rp_torchrl.game.solvers.episode_return`), ``rows``
+    pairs at a time; ``on_rows(done)`` after each block.
+
+    Every G of a deterministic table in the project comes from here (the G tables, the protocol's
+    evaluator). Each pair's arithmetic is its own (the pairs are the stencil loop's innermost axis), so
+    a pair's G has the same bits whatever else shares its block or how the pairs are chunked.
+    """
+    out = torch.empty(len(mdp_idx), dtype=torch.float64, device=tables.device)
+    for lo in range(0, len(mdp_idx), rows):
+        hi = min(lo + rows, len(mdp_idx))
+        out[lo:hi] = episode_return(mdps.select(mdp_idx[lo:hi]), tables[table_idx[lo:hi]], horizon)
+        if on_rows is not None:
+            on_rows(hi)
+    return out
+
+
+@contextmanager
+def torch_threads(threads: int) -> Iterator[None]:
+    """torch's intra-op thread count set to ``threads`` inside the block (the compiled G loop reads it too)."""
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        columns = []
-        for p, table in enumerate(policies):
-            columns.append(mdps.shared_policy_sums(table[None], spec.horizon, chunk=mdps.batch_size)[:, 0])
-            _report(progress, p + 1, len(policies))
-        return columns
+        yield
     finally:
         torch.set_num_threads(previous)
 
@@ -358,7 +369,7 @@ def _branch_and_bound(policies, thetas, spec, optimal, criteria, progress, gap_s
         c = next(c for c in criteria if (alive[c] & ~complete).any())
         members = (alive[c] & ~complete).nonzero()[:, 0]
         p = int(members[scores(c, lower[:, members]).argmin()])
-        exact[:, p] = j_star - torch.cat(parallel_map(lambda rows: _column(mdps.select(rows), policies[p], "J", spec),
+        exact[:, p] = j_star - torch.cat(parallel_map(lambda rows: _column(mdps.select(rows), policies[p], spec),
                                                       torch.arange(K).chunk(max(1, threads or torch.get_num_threads())),
                                                       threads=threads))
         lower[:, p] = upper[:, p] = exact[:, p]
