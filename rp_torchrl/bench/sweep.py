@@ -22,19 +22,21 @@ from .core import BenchContext, Figure
 
 REPO = Path(__file__).resolve().parents[2]
 
-# The README's sweep: (part, its folder under the sweep's output, train.py overrides). The Bayes AdaptDQN
-# part evaluates the network that the MCE-IRL part trained.
+# The README's sweep: (part, its folder under the sweep's output, train.py overrides). The machine's two
+# cores: the eight runs without training share them as two joblib jobs of one torch thread each (the two
+# that compute the inference passes first, so the others find them cached), then AdaptDQN trains and runs
+# its test phase on two threads, and the Bayes part evaluates the network the MCE-IRL part trained.
 SWEEP: tuple[tuple[str, str, tuple[str, ...]], ...] = (
-    ("pools, baselines, oracle", "main",
-     ("-m", "algo=adaptpool_1,adaptpool_0.25,rand,fixedmm,fixedbest,oracle", "hydra.sweep.dir={out}/main")),
-    ("posterior-aware pools", "posterior",
-     ("-m", "algo=adaptpool_risk,adaptpool_minimax", "hydra.sweep.dir={out}/posterior")),
+    ("pools, baselines, oracle, posterior-aware pools (2 joblib jobs)", "main",
+     ("-m", "launcher=joblib",
+      "algo=adaptpool_1,adaptpool_risk,fixedmm,rand,oracle,adaptpool_0.25,adaptpool_minimax,fixedbest",
+      "threads=1", "hydra.sweep.dir={out}/main")),
     # every episode scored, AdaptDQN's too: its table changes at most episodes of a run, so its scoring
     # solves G for ~1.6 M distinct (type, table) pairs (the compiled loop of rp_torchrl.game.native)
     ("AdaptDQN: training and test phase (MCE-IRL)", "dqn/0_adaptdqn",
-     ("algo=adaptdqn", "hydra.run.dir={out}/dqn/0_adaptdqn")),
+     ("algo=adaptdqn", "threads=2", "hydra.run.dir={out}/dqn/0_adaptdqn")),
     ("AdaptDQN: test phase (Bayes posterior mean)", "dqn/1_adaptdqn_bayes",
-     ("algo=adaptdqn", "inference=bayes",
+     ("algo=adaptdqn", "inference=bayes", "threads=2",
       "algo.train.checkpoint={out}/dqn/0_adaptdqn/checkpoint.pt", "hydra.run.dir={out}/dqn/1_adaptdqn_bayes")),
 )
 PAPER = ("eval=paper",)
@@ -45,7 +47,7 @@ def _overrides(part: tuple[str, ...], quick: bool) -> list[str]:
     extra = list(QUICK if quick else PAPER)
     if not any(o.startswith("algo=adaptdqn") for o in part):
         extra = [o for o in extra if not o.startswith("algo.train.")]
-    return [*part, *extra, "threads=1", "progress=false", "logger=none"]
+    return [*part, *extra, "progress=false", "logger=none"]
 
 
 def run_sweep(out: Path, cache: Path, quick: bool = False) -> list[dict]:
@@ -90,5 +92,5 @@ def figures(ctx: BenchContext) -> list[Figure]:
             for p in parts]
     rows.append(Figure(section="sweep", name=f"report of the sweep ({what})", value=report_seconds, unit="s"))
     rows.append(Figure(section="sweep", name=f"the whole sweep from an empty cache ({what})", value=total, unit="s",
-                       target=None if ctx.quick else 1800.0, note="parts run one after the other, one torch thread"))
+                       target=None if ctx.quick else 1800.0, note="parts one after the other: 2 joblib jobs of 1 torch thread, then AdaptDQN on 2 threads"))
     return rows
