@@ -1,4 +1,5 @@
-"""The compiled G loop (rp_torchrl.game.native) gives the torch loop's bits, and nothing needs it."""
+"""The compiled loops (rp_torchrl.game.native: G's stencil loop, GatheringEnv's step) give the torch ops' bits,
+and nothing needs them."""
 
 import logging
 import os
@@ -68,7 +69,7 @@ def test_without_the_library_the_torch_loop_runs(monkeypatch, caplog, pairs):
         with caplog.at_level(logging.WARNING, logger="rp_torchrl"):
             G = mdps.select(torch.arange(5)).discounted_sums(pi, spec.horizon)
         assert native.library() is None
-        assert "compiled G loop is not available" in caplog.text
+        assert "compiled loops are not available" in caplog.text
         torch.testing.assert_close(G, expected, rtol=0, atol=1e-10)
     finally:
         native.library.cache_clear()
@@ -81,6 +82,13 @@ def test_switched_off_or_off_the_cpu_it_declines(monkeypatch):
     assert native.backward_sums(r, w[:, :, :1], w, 10, 5) is None
     monkeypatch.delenv(native.ENV_SWITCH)
     assert native.backward_sums(r.float(), w[:, :, :1].float(), w.float(), 10, 5) is None  # float32: not its loop
+    from rp_torchrl.envs import GatheringEnv
+
+    env = GatheringEnv(batch_size=3, seed=0, dtype=torch.float64)  # a float64 env: the step's torch ops
+    env.reset()
+    u = torch.rand(2, 3, dtype=torch.float64)
+    assert native.gathering_step(u, torch.zeros(3, dtype=torch.long), env._y_moves, env._x_moves, env._reward_flat,
+                                 env._slot, env._x_offset, env._y_offset, env._s, env._x_base, 25, env._t, 500) is None
 
 
 def test_a_damaged_library_file_is_built_again(tmp_path):
@@ -99,8 +107,52 @@ def test_a_damaged_library_file_is_built_again(tmp_path):
     env.pop(native.ENV_SWITCH, None)
     for damage in (False, True):
         if damage:
-            (built,) = (tmp_path / "native").glob("stencil-*.so")
+            (built,) = (tmp_path / "native").glob("rp_torchrl-*.so")
             built.write_bytes(b"not a shared object")
         done = subprocess.run([sys.executable, "-c", check], env=env, capture_output=True, text=True)
         assert done.returncode == 0, done.stderr[-2000:]
     assert built.read_bytes()[:4] == b"\x7fELF"  # built again
+
+
+@pytest.mark.parametrize("partner", [None, "switching"])
+def test_compiled_env_step_gives_the_torch_steps_bits(monkeypatch, partner):
+    """GatheringEnv's step compiled (moves.c) and as torch ops: the same outputs, dtypes and states over
+    more than two episodes of random actions, through TorchRL's automatic resets and a partial reset."""
+    if native.library() is None:
+        pytest.skip("the compiled step cannot be built here")
+    from rp_torchrl.envs import GatheringEnv
+    from rp_torchrl.game.partners import SwitchingPartner
+
+    spec, grid, runs = GameSpec(horizon=40), theta_grid(1.0), 4
+    B = len(grid) * runs
+
+    def run():
+        if partner is None:
+            env = GatheringEnv(spec, batch_size=B, seed=7, theta=grid.repeat_interleave(runs, 0))
+        else:
+            population = SwitchingPartner(switch_episode=2).population(grid, spec, runs=runs, episodes=4)
+            env = GatheringEnv(spec, batch_size=B, seed=7, partner=population)
+        g = torch.Generator().manual_seed(1)
+        td, seen = env.reset(), []
+        for t in range(100):
+            td["action"] = torch.randint(0, 5, (B,), generator=g)
+            full, td = env.step_and_maybe_reset(td)
+            seen.append(full)
+            if t == 55:  # rows 0..9 start over mid-episode
+                td = env.reset(td.set("_reset", (torch.arange(B) < 10)[:, None]), set_state=False)
+        return seen
+
+    fast, slow = _both(monkeypatch, run)
+    for a, b in zip(fast, slow):
+        for key in a.keys(True, True):
+            assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), key
+
+
+def test_a_bad_action_is_refused_by_the_compiled_step_too():
+    from rp_torchrl.envs import GatheringEnv
+
+    env = GatheringEnv(batch_size=4, seed=0)
+    td = env.reset()
+    td["action"] = torch.tensor([0, 1, 5, 2])
+    with pytest.raises(ValueError, match=r"action must be in 0\.\.4; got \[5\]"):
+        env.step(td)

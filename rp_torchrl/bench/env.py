@@ -8,7 +8,8 @@ the CPU with one torch thread whatever ``--threads`` says, as the project's runs
   :class:`LegacyAliasSampler`, a copy of the sampler's loop before the shared move tables;
 * GatheringEnv in a ``step_and_maybe_reset`` loop at B = 4096 (a fixed action tensor, types of
   Theta_0.1 as in the protocol), beside :class:`FloorEnv`: the same specs, steps that only
-  allocate their outputs (what TorchRL's wrapper costs by itself);
+  allocate their outputs (what TorchRL's wrapper costs by itself), and beside the same env with its
+  step as torch ops (the compiled step of :mod:`rp_torchrl.game.native` switched off);
 * ``env.rollout`` at B = 4096, as a fraction of the floor env's rollout;
 * the full pipeline, TransformedEnv(GatheringEnv, ThetaTransform(MCE-IRL)) with
   PoolPolicy.from_grid(0.25), over whole episodes (so the per-episode MCE-IRL update is in it; its
@@ -24,7 +25,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase, TransformedEnv
 
 from ..envs import GatheringEnv, ThetaTransform
-from ..game import GameSpec, soft_bellman_policy, theta_grid
+from ..game import GameSpec, native, soft_bellman_policy, theta_grid
 from ..game.sampling import PartnerSampler, alias_table
 from ..game.kernels import single_agent_kernel
 from ..game.spec import NUM_ACTIONS
@@ -189,10 +190,20 @@ def _env_figures(ctx: BenchContext, spec: GameSpec) -> list[Figure]:
     actions = torch.randint(NUM_ACTIONS, (8, B), generator=gen, device=device)
     steps = 100 if ctx.quick else spec.horizon  # a whole episode: its done and (cheap, fixed-type) reset included
     repeat = 2 if ctx.quick else 4
-    loops = {"env": _step_loop(env, steps, actions=actions), "floor": _step_loop(floor, steps, actions=actions)}
+    # the same env with its step as torch ops (the compiled step switched off): what it replaced
+    torch_env = GatheringEnv(spec, batch_size=B, theta=_protocol_types(B, device), seed=0, device=device)
+    torch_loop = _step_loop(torch_env, steps, actions=actions)
+
+    def torch_ops():
+        with native.switched_off():
+            torch_loop()
+
+    loops = {"env": _step_loop(env, steps, actions=actions), "floor": _step_loop(floor, steps, actions=actions),
+             "torch": torch_ops}
     loops["env"]()  # warm-up
     best = _best_interleaved(loops, repeat)
-    rate, floor_rate = B * steps / best["env"], B * steps / best["floor"]
+    rate, floor_rate, torch_rate = (B * steps / best[name] for name in ("env", "floor", "torch"))
+    compiled = torch.device(device).type == "cpu" and native.library() is not None
 
     roll_steps = 50 if ctx.quick else 200
     best_roll = _best_interleaved({"env": lambda: env.rollout(roll_steps, break_when_any_done=False),
@@ -201,7 +212,12 @@ def _env_figures(ctx: BenchContext, spec: GameSpec) -> list[Figure]:
     return [
         Figure(section="env", name=f"GatheringEnv step_and_maybe_reset, B={B}", value=rate, unit="steps/s",
                baseline_name="floor env (same specs, outputs only)", baseline=floor_rate, higher_is_better=True,
-               target=ENV_TARGET, note=f"{steps}-step loop, a fixed action tensor, Theta_0.1 types"),
+               target=ENV_TARGET, note=(f"{steps}-step loop, a fixed action tensor, Theta_0.1 types; "
+                                        f"{'compiled step' if compiled else 'torch ops (no compiled step here)'}"),
+               extra={"compiled_step": compiled}),
+        Figure(section="env", name=f"GatheringEnv step, compiled against its torch ops, B={B}", value=rate,
+               unit="steps/s", baseline_name="the same step as torch ops (RP_TORCHRL_NATIVE=0)", baseline=torch_rate,
+               higher_is_better=True, note="same loop; the same outputs bit for bit (tests/test_native.py)"),
         Figure(section="env", name=f"GatheringEnv rollout / floor rollout, B={B}", value=roll / floor_roll,
                unit="x floor", higher_is_better=True, target=ROLLOUT_RATIO_TARGET,
                note=f"rollout({roll_steps}, break_when_any_done=False): {roll:,.0f} vs floor {floor_roll:,.0f} steps/s",

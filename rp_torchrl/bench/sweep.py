@@ -23,13 +23,14 @@ from .core import BenchContext, Figure
 REPO = Path(__file__).resolve().parents[2]
 
 # The README's sweep: (part, its folder under the sweep's output, train.py overrides). The machine's two
-# cores: the eight runs without training share them as two joblib jobs of one torch thread each (the two
-# that compute the inference passes first, so the others find them cached), then AdaptDQN trains and runs
-# its test phase on two threads, and the Bayes part evaluates the network the MCE-IRL part trained.
+# cores: the eight runs without training share them as two joblib jobs of one torch thread each, the
+# longest first (the two that compute the inference passes, so the others find them cached, then
+# adaptpool_minimax, which like adaptpool_risk runs the posterior through its own test phase), then
+# AdaptDQN trains and runs its test phase on two threads, and the Bayes part evaluates its network.
 SWEEP: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("pools, baselines, oracle, posterior-aware pools (2 joblib jobs)", "main",
      ("-m", "launcher=joblib",
-      "algo=adaptpool_1,adaptpool_risk,fixedmm,rand,oracle,adaptpool_0.25,adaptpool_minimax,fixedbest",
+      "algo=adaptpool_1,adaptpool_risk,adaptpool_minimax,fixedmm,rand,oracle,adaptpool_0.25,fixedbest",
       "threads=1", "hydra.sweep.dir={out}/main")),
     # every episode scored, AdaptDQN's too: its table changes at most episodes of a run, so its scoring
     # solves G for ~1.6 M distinct (type, table) pairs (the compiled loop of rp_torchrl.game.native)
@@ -92,5 +93,6 @@ def figures(ctx: BenchContext) -> list[Figure]:
             for p in parts]
     rows.append(Figure(section="sweep", name=f"report of the sweep ({what})", value=report_seconds, unit="s"))
     rows.append(Figure(section="sweep", name=f"the whole sweep from an empty cache ({what})", value=total, unit="s",
-                       target=None if ctx.quick else 1800.0, note="parts one after the other: 2 joblib jobs of 1 torch thread, then AdaptDQN on 2 threads"))
+                       target=None if ctx.quick else 1800.0,
+                       note="parts one after the other: 2 joblib jobs of 1 torch thread, then AdaptDQN on 2 threads"))
     return rows

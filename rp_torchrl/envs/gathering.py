@@ -30,7 +30,9 @@ restart only the masked rows.
 Moves are drawn by :class:`~rp_torchrl.game.sampling.MoveTable` (Walker alias tables), the same
 primitive :class:`~rp_torchrl.game.sampling.PartnerSampler` uses for x: x's action and next cell
 together from one uniform, y's next cell from another; both uniforms come from one ``torch.rand``
-call on the env's generator, so a seed fixes every rollout.
+call on the env's generator, so a seed fixes every rollout. On the CPU the step runs compiled
+(:func:`rp_torchrl.game.native.gathering_step`, the same draws and bits) where the C code can be
+built; else, and on other devices, as the same chain of torch ops.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from ..game import native
 from ..game.kernels import joint_reward
 from ..game.partners import Population
 from ..game.sampling import kernel_move_table, partner_joint_law, partner_move_table
@@ -60,7 +63,8 @@ class GatheringEnv(EnvBase):
     (action, cell). x's tables and y's rewards are kept once per distinct type in play (a bank
     of B slots, refilled at resets that bring new types), so 4410 partners of 441 types gather
     from 441 types' tables. A step draws both uniforms with one ``torch.rand`` call and is a
-    fixed chain of about 30 batched ops; the output TensorDict is built without re-validation.
+    fixed chain of about 30 batched ops (on the CPU one compiled call, the same bits); the output
+    TensorDict is built without re-validation.
 
     State tensors (cells, types) are replaced, never written in place, so the returned
     tensordicts may share them without copies: a later step cannot change an earlier output.
@@ -244,11 +248,14 @@ class GatheringEnv(EnvBase):
         self._theta = self._theta.index_put((index,), theta)
         self._has_theta[index] = True
 
-    def _output(self, x_action: torch.Tensor, new_partner: torch.Tensor, **extra: torch.Tensor) -> TensorDict:
+    def _output(self, x_action: torch.Tensor, new_partner: torch.Tensor, observation: torch.Tensor | None = None,
+                **extra: torch.Tensor) -> TensorDict:
         """The observation keys of the current state (and ``extra``), in a fresh TensorDict."""
+        if observation is None:
+            observation = self._obs_table.index_select(0, self._s)
         # every value already has its spec's shape, dtype and device: skip TensorDict's checks
         return TensorDict._new_unsafe(
-            dict(observation=self._obs_table.index_select(0, self._s), x_cell=self._x, y_cell=self._y,
+            dict(observation=observation, x_cell=self._x, y_cell=self._y,
                  x_action=x_action, theta=self._theta, new_partner=new_partner, **extra),
             batch_size=self.batch_size, device=self.device)
 
@@ -296,27 +303,40 @@ class GatheringEnv(EnvBase):
             low, high = torch.aminmax(action)
             if int(low) < 0 or int(high) >= NUM_ACTIONS:
                 self._refuse(action)
+        B = self.batch_size[0]
+        u = torch.rand(2, B, generator=self._rng, dtype=torch.float64, device=self.device)  # x's draw, y's draw
+        try:  # the compiled step where it runs (the same bits), else the same chain as torch ops
+            moved = native.gathering_step(u, action, self._y_moves, self._x_moves, self._reward_flat, self._slot,
+                                          self._x_offset, self._y_offset, self._s, self._x_base, self.game.num_cells,
+                                          self._t, self.game.horizon)
+            if moved is None:
+                moved = self._moved(action, u)
+        except IndexError:  # an action outside 0..A-1 (on the CPU the gathers are the range check)
+            self._refuse(action)
+        self._x, self._y, self._s = moved.x, moved.y, moved.s
+        self._x_offset, self._y_offset = moved.x_offset, moved.y_offset
+        return self._output(moved.x_action, moved.new_partner, observation=moved.observation, reward=moved.reward,
+                            done=moved.done, terminated=moved.terminated, truncated=moved.truncated)
+
+    def _moved(self, action: torch.Tensor, u: torch.Tensor) -> native.Moved:
+        """:func:`~rp_torchrl.game.native.gathering_step` as torch ops: y first, before any state changes
+        (its table lookup is also the range check of the actions: an action outside 0..A-1 puts the row
+        offset outside y's table), then the reward of the state before the move, then x; the step count
+        ``_t`` is incremented in place."""
         B, C = self.batch_size[0], self.game.num_cells
         x_moves, y_moves = self._x_moves, self._y_moves
-        u = torch.rand(2, B, generator=self._rng, dtype=torch.float64, device=self.device)  # x's draw, y's draw
-        # y first, before any state changes: on the CPU its table lookup is also the range check
-        # of the actions (an action outside 0..A-1 puts the row offset outside y's table)
-        try:
-            pick = y_moves.draw(torch.add(self._y_offset, action, alpha=C * y_moves.width), u[1])  # row a * C + y
-        except IndexError:
-            self._refuse(action)
-        y, self._y_offset = y_moves.lookup("cell", pick, torch.long), y_moves.lookup("next", pick)
+        pick = y_moves.draw(torch.add(self._y_offset, action, alpha=C * y_moves.width), u[1])  # row a * C + y
+        y, y_offset = y_moves.lookup("cell", pick, torch.long), y_moves.lookup("next", pick)
         reward = self._reward_flat.index_select(0, torch.add(self._slot, self._s, alpha=B))  # R(s_t): before the move
         pick = x_moves.draw(self._x_offset, u[0])  # x's (action, next cell) from one uniform
         x_action = x_moves.lookup("label", pick).long()  # uint8 tables: an eighth of the bytes to gather
-        self._x, self._y = x_moves.lookup("cell", pick).long(), y
-        self._x_offset = torch.add(self._x_base, self._x, alpha=B * x_moves.width)
-        self._s = self._x * C + self._y
+        x = x_moves.lookup("cell", pick).long()
+        s = x * C + y
         self._t += 1
         truncated = (self._t >= self.game.horizon)[:, None]  # (B, 1)
-        return self._output(x_action, torch.zeros(B, 1, dtype=torch.bool, device=self.device),
-                            reward=reward[:, None], done=truncated.clone(), terminated=torch.zeros_like(truncated),
-                            truncated=truncated)
+        return native.Moved(x, y, s, torch.add(self._x_base, x, alpha=B * x_moves.width), y_offset, x_action,
+                            reward[:, None], self._obs_table.index_select(0, s), truncated, truncated.clone(),
+                            torch.zeros_like(truncated), torch.zeros_like(truncated))
 
     @staticmethod
     def _refuse(action: torch.Tensor) -> None:

@@ -1,16 +1,21 @@
-"""The G stencil loop compiled from C (``stencil.c``), built on first use with the system's C compiler.
+"""The project's two inner loops compiled from C, built on first use with the system's C compiler.
 
-Why C: G of a (type, table) pair is 500 steps of two 5-point stencils (~6k multiply-adds a step).
-As torch ops a step is ten calls that each stream the whole batch through memory (about 1.5 G
-multiply-adds a second on one core, see docs/performance.md); ``torch.compile`` fused them to about
-twice that. The C loop keeps a block of 32 pairs in the core's cache for all 500 steps and runs the
-multiply-adds as 512-bit vector instructions: about four times the torch loop, with the same bits
-(``stencil.c`` says why). AdaptDQN's every-episode test phase solves over a million such pairs.
+* ``stencil.c``: G of (type, table) pairs. A pair's G is 500 steps of two 5-point stencils (~6k
+  multiply-adds a step). As torch ops a step is ten calls that each stream the whole batch through
+  memory (about 1.5 G multiply-adds a second on one core, see docs/performance.md); ``torch.compile``
+  fused them to about twice that. The C loop keeps a block of 32 pairs in the core's cache for all 500
+  steps and runs the multiply-adds as 512-bit vector instructions: about four times the torch loop,
+  with the same bits (``stencil.c`` says why). Every G table and AdaptDQN's every-episode test phase
+  (over a million pairs) run through it.
+* ``moves.c``: one step of :class:`~rp_torchrl.envs.GatheringEnv`, whose ~20 batched gathers and index
+  operations cost more in torch's per-call overhead than in arithmetic at the batch sizes of the
+  protocol; the same draws, so the same bits.
 
-Nothing depends on it: where no compiler is found, the build fails, the tensors are not float64 on
-the CPU, or ``RP_TORCHRL_NATIVE=0`` is set, :func:`backward_sums` returns None and the caller runs
-its torch loop (a warning says why once). The library is built once per source, compiler and CPU
-into ``$RP_TORCHRL_CACHE/native`` (default ``~/.cache/rp_torchrl/native``).
+Nothing depends on them: where no compiler is found, the build fails, the tensors are not of the
+dtype or device the C code takes, or ``RP_TORCHRL_NATIVE=0`` is set, :func:`backward_sums` and
+:func:`gathering_step` return None and the caller runs its torch ops (a warning says why once). The
+library is built once per source, compiler and CPU into ``$RP_TORCHRL_CACHE/native`` (default
+``~/.cache/rp_torchrl/native``).
 """
 
 from __future__ import annotations
@@ -27,16 +32,17 @@ import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, NamedTuple
 
 import torch
 
 from ..files import default_cache_dir
 from .kernels import neighbour_mask, stencil_offsets
+from .spec import NUM_ACTIONS
 
 log = logging.getLogger("rp_torchrl")
 
-SOURCE = Path(__file__).with_name("stencil.c")
+SOURCES = (Path(__file__).with_name("stencil.c"), Path(__file__).with_name("moves.c"))
 # -march=native: the host's vector width (hence the CPU in the library's key); no -ffast-math, and
 # -ffp-contract=off so that the only fused multiply-adds are the explicit fma() calls
 FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-ffp-contract=off", "-std=c99", "-shared", "-fPIC")
@@ -44,7 +50,7 @@ ENV_SWITCH = "RP_TORCHRL_NATIVE"
 
 
 def enabled() -> bool:
-    """Whether the compiled loop may be used: ``RP_TORCHRL_NATIVE`` unset or not ``0``."""
+    """Whether the compiled loops may be used: ``RP_TORCHRL_NATIVE`` unset or not ``0``."""
     return os.environ.get(ENV_SWITCH, "1") != "0"
 
 
@@ -64,11 +70,11 @@ def switched_off() -> Iterator[None]:
 
 @functools.lru_cache(maxsize=1)
 def library() -> ctypes.CDLL | None:
-    """The compiled ``stencil.c``, built if needed; None (and one warning) where it cannot be built."""
+    """The compiled ``stencil.c`` and ``moves.c``, built if needed; None (one warning) where they cannot be."""
     try:
         return _load()
     except (OSError, subprocess.SubprocessError, RuntimeError) as error:
-        log.warning("the compiled G loop is not available (%s); using the torch loop (same values, slower)",
+        log.warning("the compiled loops are not available (%s); using the torch ops (same values, slower)",
                     error)
         return None
 
@@ -92,10 +98,10 @@ def _cpu_identity() -> str:
 def _load() -> ctypes.CDLL:
     cc = _compiler()
     version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
-    source = SOURCE.read_bytes()
-    key = hashlib.sha256(b"\0".join([source, " ".join(FLAGS).encode(), version.encode(),
+    sources = [path.read_bytes() for path in SOURCES]
+    key = hashlib.sha256(b"\0".join([*sources, " ".join(FLAGS).encode(), version.encode(),
                                      _cpu_identity().encode()])).hexdigest()[:16]
-    target = default_cache_dir() / "native" / f"stencil-{key}.so"
+    target = default_cache_dir() / "native" / f"rp_torchrl-{key}.so"
     if not target.exists():
         _build(cc, target)
     try:
@@ -107,15 +113,19 @@ def _load() -> ctypes.CDLL:
     lib.stencil_lanes.restype = ctypes.c_int
     lib.backward_sums.restype = ctypes.c_int
     lib.backward_sums.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 6
+    lib.gathering_step.restype = ctypes.c_int
+    lib.gathering_step.argtypes = [ctypes.c_int64] * 3 + [ctypes.c_void_p] * 2 + [ctypes.c_int64] + \
+        [ctypes.c_void_p] * 3 + [ctypes.c_int64] + [ctypes.c_void_p] * 17 + \
+        [ctypes.c_int64] + [ctypes.c_void_p] * 5
     return lib
 
 
 def _build(cc: str, target: Path) -> None:
-    """Compile ``stencil.c`` into ``target``: built aside in the same folder, then renamed (atomic)."""
+    """Compile the sources into ``target``: built aside in the same folder, then renamed (atomic)."""
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
         built = Path(tmp) / target.name
-        done = subprocess.run([cc, *FLAGS, str(SOURCE), "-o", str(built), "-lm"], capture_output=True, text=True,
+        done = subprocess.run([cc, *FLAGS, *map(str, SOURCES), "-o", str(built), "-lm"], capture_output=True, text=True,
                               timeout=120)
         if done.returncode != 0:
             raise RuntimeError(f"{Path(cc).name} failed: {done.stderr.strip()[-500:]}")
@@ -171,3 +181,60 @@ def backward_sums(r: torch.Tensor, wx: torch.Tensor, wy: torch.Tensor, steps: in
     if any(status):
         raise MemoryError("the compiled G loop could not allocate its scratch buffer")
     return V.movedim(0, 2).reshape(C, C, blocks * lanes)[..., :b]
+
+
+class Moved(NamedTuple):
+    """The state after one step of :func:`gathering_step`, (B,) each, and what the step outputs."""
+
+    x: torch.Tensor  # int64 cells
+    y: torch.Tensor
+    s: torch.Tensor  # x * C + y
+    x_offset: torch.Tensor  # int64 row offsets of the next draws
+    y_offset: torch.Tensor
+    x_action: torch.Tensor  # int64
+    reward: torch.Tensor  # (B, 1) R(s_t), the reward table's dtype
+    observation: torch.Tensor  # (B, 2C) one-hot(x), one-hot(y), the reward table's dtype
+    truncated: torch.Tensor  # (B, 1) bool: the step count reached the horizon
+    done: torch.Tensor  # (B, 1) bool, its own tensor (TorchRL may write into it)
+    terminated: torch.Tensor  # (B, 1) bool, all False
+    new_partner: torch.Tensor  # (B, 1) bool, all False (a step never brings a new partner)
+
+
+def gathering_step(u: torch.Tensor, action: torch.Tensor, y_moves, x_moves, reward_flat: torch.Tensor,
+                   slot: torch.Tensor, x_offset: torch.Tensor, y_offset: torch.Tensor, s: torch.Tensor,
+                   x_base: torch.Tensor, num_cells: int, t: torch.Tensor, horizon: int) -> Moved | None:
+    """One step of :class:`~rp_torchrl.envs.GatheringEnv`'s B instances (``moves.c``): y's draw from
+    ``y_moves`` at ``y_offset + action * C * W_y``, the reward ``reward_flat[s * B + slot]`` of the state
+    before the move, x's draw from ``x_moves`` at ``x_offset``; both uniforms ``u`` (2, B) float64 (x's,
+    y's). The step count ``t`` (B,) int64 is incremented in place. ``y_moves``, ``x_moves``:
+    :class:`~rp_torchrl.game.sampling.MoveTable`.
+
+    None where the compiled step cannot run (the env then runs its torch ops): not on the CPU, a
+    reward table other than float32, cell or label tables wider than uint8 (grids over 255 cells).
+    Raises IndexError for an action outside 0..4, as the torch ops' gather does.
+    """
+    if (not enabled() or u.device.type != "cpu" or reward_flat.dtype != torch.float32 or t.dtype != torch.long
+            or not t.is_contiguous()
+            or any(m.table(name).dtype != torch.uint8 for m, name in
+                   ((y_moves, "cell"), (x_moves, "cell"), (x_moves, "label")))):
+        return None
+    lib = library()
+    if lib is None:
+        return None
+    B, C, u = u.shape[1], num_cells, u.contiguous()
+    longs = [t.to(torch.long).contiguous() for t in (action, slot, x_offset, y_offset, s, x_base)]
+    new = [torch.empty(B, dtype=torch.long) for _ in range(6)]  # x, y, s, x_offset, y_offset, x_action
+    reward = torch.empty(B, 1, dtype=torch.float32)
+    observation = torch.empty(B, 2 * C, dtype=torch.float32)
+    flags = [torch.empty(B, 1, dtype=torch.bool) for _ in range(4)]  # truncated, done, terminated, new_partner
+    tables = [y_moves.threshold, y_moves.table("cell"), y_moves.table("next", torch.int32),
+              x_moves.threshold, x_moves.table("label"), x_moves.table("cell")]
+    pointer = lambda t: t.data_ptr()  # noqa: E731  (the tensors stay referenced above until the call returns)
+    status = lib.gathering_step(B, C, NUM_ACTIONS, pointer(u), pointer(longs[0]),
+                                y_moves.width, *map(pointer, tables[:3]), x_moves.width, *map(pointer, tables[3:]),
+                                pointer(reward_flat), *map(pointer, longs[1:]), *map(pointer, new),
+                                pointer(reward), pointer(observation), horizon, pointer(t), *map(pointer, flags))
+    if status:
+        raise IndexError(f"action {int(action[status - 1])} is outside 0..{NUM_ACTIONS - 1}")
+    x, y, s_new, x_offset_new, y_offset_new, x_action = new
+    return Moved(x, y, s_new, x_offset_new, y_offset_new, x_action, reward, observation, *flags)
