@@ -23,7 +23,7 @@ from ..game import native
 from ..game.mdp import gathering_mdp
 from ..game.solvers import best_response, policy_probs
 from ..game.spec import GameSpec, theta_grid
-from ..game.tables import best_responses, pair_returns, regret_picks, value_table
+from ..game.tables import best_responses, pair_returns, regret_picks, torch_threads, value_table
 from .core import BenchContext, Figure, timed
 
 SECTION = "tables"
@@ -51,12 +51,8 @@ def _reference_table(policies: torch.Tensor, thetas: torch.Tensor, spec: GameSpe
 
 def _one_thread(fn):
     """``fn()`` with one torch thread: the former paths' fastest setting on this project's busy 2 cores."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with torch_threads(1):
         return fn()
-    finally:
-        torch.set_num_threads(previous)
 
 
 def _g_table(ctx: BenchContext, spec: GameSpec, types: torch.Tensor) -> Figure:

@@ -228,16 +228,12 @@ def parallel_map(fn: Callable, items, *, threads: int | None = None, progress: P
     """
     items = list(items)
     threads = _threads(threads)
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with torch_threads(1):
         if threads <= 1 or len(items) <= 1:
             results = map(fn, items)
             return [_reported(progress, i, len(items), r) for i, r in enumerate(results)]
         with ThreadPoolExecutor(threads) as pool:
             return [_reported(progress, i, len(items), r) for i, r in enumerate(pool.map(fn, items))]
-    finally:
-        torch.set_num_threads(previous)
 
 
 def _reported(progress: Progress | None, i: int, total: int, result):
