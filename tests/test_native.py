@@ -75,6 +75,26 @@ def test_without_the_library_the_torch_loop_runs(monkeypatch, caplog, pairs):
         native.library.cache_clear()
 
 
+def test_flags_the_compiler_refuses_fall_back_to_the_portable_build(monkeypatch, tmp_path, pairs):
+    """A compiler that refuses the host-tuned flags (another architecture's compiler, say) gets the portable
+    build: the library still loads and G keeps the torch loop's bits."""
+    if native.library() is None:
+        pytest.skip("the compiled loop cannot be built here")
+    spec, mdps, tables = pairs
+    pi = policy_probs(tables[:5], 5)
+    sub = mdps.select(torch.arange(5))
+    monkeypatch.setenv("RP_TORCHRL_CACHE", str(tmp_path))
+    monkeypatch.setattr(native, "FLAG_SETS", (("-mno-such-flag-anywhere", *native.FLAGS), native.PORTABLE_FLAGS))
+    native.library.cache_clear()
+    try:
+        fast, slow = _both(monkeypatch, lambda: sub.discounted_sums(pi, spec.horizon))
+        assert native.library() is not None and len(list((tmp_path / "native").glob("rp_torchrl-*.so"))) == 1
+        if FMA_CPU:
+            assert torch.equal(fast, slow)
+    finally:
+        native.library.cache_clear()
+
+
 def test_switched_off_or_off_the_cpu_it_declines(monkeypatch):
     r = torch.zeros(25, 25, 3, dtype=torch.float64)
     w = torch.zeros(5, 25, 25, 3, dtype=torch.float64)

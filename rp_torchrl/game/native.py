@@ -15,7 +15,8 @@ Nothing depends on them: where no compiler is found, the build fails, the tensor
 dtype or device the C code takes, or ``RP_TORCHRL_NATIVE=0`` is set, :func:`backward_sums` and
 :func:`gathering_step` return None and the caller runs its torch ops (a warning says why once). The
 library is built once per source, compiler and CPU into ``$RP_TORCHRL_CACHE/native`` (default
-``~/.cache/rp_torchrl/native``).
+``~/.cache/rp_torchrl/native``), with the host's vector flags, or portable ones where the compiler
+refuses those (another architecture's).
 """
 
 from __future__ import annotations
@@ -46,6 +47,10 @@ SOURCES = (Path(__file__).with_name("stencil.c"), Path(__file__).with_name("move
 # -march=native: the host's vector width (hence the CPU in the library's key); no -ffast-math, and
 # -ffp-contract=off so that the only fused multiply-adds are the explicit fma() calls
 FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-ffp-contract=off", "-std=c99", "-shared", "-fPIC")
+# where the host's compiler refuses those (-mprefer-vector-width is x86's): the same code for the generic
+# target; fma() is still one correctly rounded fused multiply-add, so the bits do not change
+PORTABLE_FLAGS = ("-O3", "-ffp-contract=off", "-std=c99", "-shared", "-fPIC")
+FLAG_SETS = (FLAGS, PORTABLE_FLAGS)
 ENV_SWITCH = "RP_TORCHRL_NATIVE"
 
 
@@ -99,17 +104,31 @@ def _load() -> ctypes.CDLL:
     cc = _compiler()
     version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
     sources = [path.read_bytes() for path in SOURCES]
-    key = hashlib.sha256(b"\0".join([*sources, " ".join(FLAGS).encode(), version.encode(),
-                                     _cpu_identity().encode()])).hexdigest()[:16]
-    target = default_cache_dir() / "native" / f"rp_torchrl-{key}.so"
-    if not target.exists():
-        _build(cc, target)
+
+    def target(flags: tuple[str, ...]) -> Path:
+        key = hashlib.sha256(b"\0".join([*sources, " ".join(flags).encode(), version.encode(),
+                                         _cpu_identity().encode()])).hexdigest()[:16]
+        return default_cache_dir() / "native" / f"rp_torchrl-{key}.so"
+
+    # a library built before (with the first flag set that worked), else a build, flag set by flag set
+    flags = next((f for f in FLAG_SETS if target(f).exists()), None)
+    if flags is None:
+        errors = []
+        for flags in FLAG_SETS:
+            try:
+                _build(cc, target(flags), flags)
+                break
+            except RuntimeError as error:
+                errors.append(error)
+        else:
+            raise errors[0]
+    path = target(flags)
     try:
-        lib = ctypes.CDLL(str(target))
+        lib = ctypes.CDLL(str(path))
     except OSError:  # a damaged file where the library should be: built again, once
-        target.unlink(missing_ok=True)
-        _build(cc, target)
-        lib = ctypes.CDLL(str(target))
+        path.unlink(missing_ok=True)
+        _build(cc, path, flags)
+        lib = ctypes.CDLL(str(path))
     lib.stencil_lanes.restype = ctypes.c_int
     lib.backward_sums.restype = ctypes.c_int
     lib.backward_sums.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 6
@@ -120,12 +139,12 @@ def _load() -> ctypes.CDLL:
     return lib
 
 
-def _build(cc: str, target: Path) -> None:
-    """Compile the sources into ``target``: built aside in the same folder, then renamed (atomic)."""
+def _build(cc: str, target: Path, flags: tuple[str, ...]) -> None:
+    """Compile the sources with ``flags`` into ``target``: built aside in the same folder, then renamed (atomic)."""
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
         built = Path(tmp) / target.name
-        done = subprocess.run([cc, *FLAGS, *map(str, SOURCES), "-o", str(built), "-lm"], capture_output=True, text=True,
+        done = subprocess.run([cc, *flags, *map(str, SOURCES), "-o", str(built), "-lm"], capture_output=True, text=True,
                               timeout=120)
         if done.returncode != 0:
             raise RuntimeError(f"{Path(cc).name} failed: {done.stderr.strip()[-500:]}")
