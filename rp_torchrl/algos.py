@@ -25,6 +25,7 @@ from .policies.dqn import AdaptDQNPolicy
 from .policies.pool import PoolPolicy
 from .policies.risk import POLICY_UPDATES, RULES, PosteriorPoolPolicy, check_level
 from .inference.base import TypeInference
+from .inference.bayes_tau import POSTERIOR_OVER, tau_grid
 from .run import CHECKPOINT_FILE, RunContext, check_config, check_partner
 from .training import AdaptDQNTrainer
 
@@ -70,7 +71,8 @@ def _check_fixed(criterion: str, candidate_step: float = 0.1, type_step: float =
 
 def _check_adaptpool_posterior(rule: str = "risk", eps: float = 0.25, level: float = 0.99,
                                update_every: str = "episode", grid_step: float | None = None, grid_points=None,
-                               **_) -> None:
+                               posterior: str = "theta", taus=None, tau_min: float = 0.1, tau_max: float = 10.0,
+                               tau_count: int = 9, **_) -> None:
     if rule not in RULES:
         raise ValueError(f"algo.rule must be one of {RULES}; got {rule!r}")
     if update_every not in POLICY_UPDATES:
@@ -80,6 +82,10 @@ def _check_adaptpool_posterior(rule: str = "risk", eps: float = 0.25, level: flo
     if grid_step is None and grid_points is None:
         raise ValueError(f"adaptpool_{rule} acts on a posterior over a grid: it needs inference=bayes or bayes_tau "
                          "(the config reads the grid from inference.grid_step / inference.grid_points)")
+    if posterior not in POSTERIOR_OVER:
+        raise ValueError(f"inference.posterior must be one of {POSTERIOR_OVER}; got {posterior!r}")
+    if posterior == "joint":
+        tau_grid(taus, tau_min=tau_min, tau_max=tau_max, tau_count=tau_count)
 
 
 def _check_adaptdqn(target: str = "qstar", checkpoint: str | None = None, resume: bool = False,
@@ -157,13 +163,17 @@ def check_policy(policy) -> TypeConditionedPolicy:
 
 
 def adaptpool_posterior(rule: str = "risk", *, eps: float = 0.25, level: float = 0.99, update_every: str = "episode",
-                        grid_step: float | None = None, grid_points=None, spec: GameSpec,
+                        grid_step: float | None = None, grid_points=None, posterior: str = "theta", taus=None,
+                        tau_min: float = 0.1, tau_max: float = 10.0, tau_count: int = 9, spec: GameSpec,
                         ctx: RunContext) -> PosteriorPoolPolicy:
     """adaptpool_risk / adaptpool_minimax: the candidates are the best responses of Theta_eps; each
     episode (or step) the one of least posterior-expected regret (``rule="risk"``) or of least
     worst regret over the credible set of mass ``level`` (``"minimax"``). The regret table over
     the posterior's grid (the inference module's: the configs pass ``inference.grid_step`` /
-    ``grid_points``) is computed exactly once and cached in ``ctx.cache_dir``."""
+    ``grid_points``) is computed exactly once and cached in ``ctx.cache_dir``. With
+    ``inference=bayes_tau inference.posterior=joint`` its rows are the pairs (theta, tau) of the
+    inference's grids (``inference.taus`` or ``tau_min`` / ``tau_max`` / ``tau_count``), each
+    candidate's regret measured against x at that temperature."""
     if grid_step is None and grid_points is None:
         raise ValueError(f"adaptpool_{rule} acts on a posterior over a grid: it needs inference=bayes "
                          "(the config reads the grid from inference.grid_step / inference.grid_points)")
@@ -171,8 +181,9 @@ def adaptpool_posterior(rule: str = "risk", *, eps: float = 0.25, level: float =
         grid_points = [[float(v) for v in point] for point in grid_points]  # Hydra hands ListConfigs
         grid_step = None
     start = time.perf_counter()
+    joint_taus = None if posterior == "theta" else tau_grid(taus, tau_min=tau_min, tau_max=tau_max, tau_count=tau_count)
     policy = PosteriorPoolPolicy.from_grids(grid_step=grid_step, grid_points=grid_points, eps=eps, spec=spec, rule=rule,
-                                            level=level, update_every=update_every,
+                                            level=level, update_every=update_every, taus=joint_taus,
                                             cache_dir=ctx.cache_dir).to(ctx.device)
     seconds = time.perf_counter() - start
     regret = policy.regret

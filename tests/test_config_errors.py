@@ -60,6 +60,7 @@ TABLE = {
     "logger.offline": (["logger=wandb"], ["maybe"], "true or false"),
     "algo.eps": (["algo=adaptpool"], [0.3, 0, "x"], "divides 2"),
     "algo.rule": (["algo=adaptpool_risk"], ["median"], "one of ('risk', 'minimax')"),
+    "inference.posterior": (["inference=bayes_tau"], ["both"], "one of ('theta', 'joint')"),
     "algo.level": (["algo=adaptpool_minimax"], [0, 1.5, "x"], "(0, 1]"),
     "algo.update_every": (["algo=adaptpool_risk"], ["sometimes"], "one of ('episode', 'step')"),
     "algo.train.criterion": (["algo=fixedmm"], ["median"], "one of"),
@@ -86,7 +87,8 @@ TABLE = {
 }
 # Fields that are not a user's input: Hydra's targets, and names and links composed from other fields.
 NOT_INPUT = {"_target_", "algo.name", "algo.train.eps", "algo.train.rule", "algo.train.level",
-             "algo.train.update_every", "algo.train.grid_step", "algo.train.grid_points", "logger.project"}
+             "algo.train.update_every", "algo.train.grid_step", "algo.train.grid_points", "algo.train.posterior",
+             "algo.train.taus", "algo.train.tau_min", "algo.train.tau_max", "algo.train.tau_count", "logger.project"}
 # Every field of the partner and bayes_tau groups lives in their own table (tests/test_partners.py).
 OTHER_TABLES = ("partner.", "inference.tau", "inference.taus", "inference.hazard")
 

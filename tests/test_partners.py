@@ -30,7 +30,7 @@ from rp_torchrl.inference import BayesInference, FixedInference, MCEIRLInference
 from rp_torchrl.inference.bayes_tau import BayesTauInference, tau_grid
 from rp_torchrl.inference.run import population_episodes, streamed_episodes
 from rp_torchrl.policies import PoolPolicy
-from rp_torchrl.policies.risk import RiskPoolPolicy
+from rp_torchrl.policies.risk import RiskPoolPolicy, g_regret_table, pick_min_rows
 from rp_torchrl.run import check_partner
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -340,6 +340,55 @@ def test_posterior_policies_read_the_marginal_over_theta():
     res = run_protocol(policy, module, SPEC, EvalConfig(type_step=1.0, runs=1, episodes=3), seed=0,
                        partner=SoftBellmanPartner(tau=0.3))
     assert torch.isfinite(res.totals).all() and res.totals.shape == (9, 1, 3)
+
+
+def test_the_joint_posterior_sums_to_the_marginal_and_leaves_the_estimates_unchanged():
+    grid, taus = theta_grid(1.0), [0.3, 1.0, 3.0]
+    policies = SoftBellmanPartner(tau=0.3).policies(grid, SPEC)
+    draws = [_episodes(policies[k:k + 1], 4, k) for k in (6, 2)]  # (1, 4, T) each: types (1, -1), (-1, 1)
+    cells, actions = torch.cat([c for c, _ in draws]), torch.cat([a for _, a in draws])
+    theta = BayesTauInference(SPEC, grid_step=1.0, taus=taus)
+    joint = BayesTauInference(SPEC, grid_step=1.0, taus=taus, posterior="joint")
+    _, est_theta, post_theta = theta.run_episodes(theta.init_state(2), cells, actions, with_posterior=True)
+    _, est_joint, post_joint = joint.run_episodes(joint.init_state(2), cells, actions, with_posterior=True)
+    assert joint.posterior_size == 27 and post_joint.shape == (2, 4, 27)
+    assert torch.equal(est_theta, est_joint)
+    torch.testing.assert_close(post_joint.view(2, 4, 9, 3).sum(-1), post_theta, rtol=0, atol=1e-12)
+    assert torch.equal(joint.posterior_points, grid.repeat_interleave(3, 0))
+    assert torch.equal(joint.posterior_taus, torch.tensor(taus, dtype=torch.float64).repeat(9))
+
+
+def test_a_joint_regret_table_plays_the_best_candidate_for_x_at_the_posteriors_temperature():
+    """Rows (theta_k, tau_l): the regret of each candidate against x at that temperature; a posterior
+    certain of a pair plays that row's best candidate, and for some types the best candidate depends
+    on how rational x is, which the marginal over theta (regrets of the model's x) cannot see."""
+    spec = GameSpec(horizon=60)
+    taus = torch.tensor([0.1, 1.0, 10.0], dtype=torch.float64)
+    module = BayesTauInference(spec, grid_step=1.0, taus=taus.tolist(), posterior="joint")
+    policy = RiskPoolPolicy.from_grids(eps=1.0, spec=spec, inference=module)
+    policy.check_inference(module)
+    grid = theta_grid(1.0)
+    for j, tau in enumerate(taus.tolist()):
+        expected = g_regret_table(grid, policy.tables, dataclasses.replace(spec, tau=tau))
+        torch.testing.assert_close(policy.regret[j::3], expected, rtol=0, atol=0)
+    certain = torch.eye(27, dtype=torch.float64)
+    picks = policy.pick(certain).view(9, 3)
+    assert torch.equal(picks.reshape(-1), pick_min_rows(policy.regret))
+    assert (picks[:, 0] != picks[:, 2]).any()  # a very rational and a nearly random x call for other candidates
+    with pytest.raises(ValueError, match=r"over \(theta, tau\) but the inference module's posterior is over theta"):
+        policy.check_inference(BayesTauInference(spec, grid_step=1.0, taus=taus.tolist()))
+    res = run_protocol(policy, module, spec, EvalConfig(type_step=1.0, runs=1, episodes=3), seed=0,
+                       partner=SoftBellmanPartner(tau=0.1))
+    assert torch.isfinite(res.totals).all() and res.totals.shape == (9, 1, 3)
+
+
+def test_train_py_runs_adaptpool_risk_on_the_joint_posterior(tmp_path):
+    proc = _train(tmp_path, "algo=adaptpool_risk", "inference=bayes_tau", "inference.posterior=joint",
+                  "inference.grid_step=1", "inference.taus=[0.3,1.0,3.0]", "algo.eps=1", "partner.tau=0.3",
+                  "eval.type_step=1", "eval.runs=1", "eval.episodes=3")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert (tmp_path / "run" / "results.npz").is_file()
+    assert "x 27 posterior grid points" in (tmp_path / "run" / "train.log").read_text()  # 9 thetas x 3 taus
 
 
 # ------------------------------------------------------------------ replay

@@ -18,3 +18,9 @@ train:
   update_every: ${..update_every}
   grid_step: ${oc.select:inference.grid_step,null}
   grid_points: ${oc.select:inference.grid_points,null}
+  # inference=bayes_tau inference.posterior=joint: regrets over the (theta, tau) grid (docs/partners.md)
+  posterior: ${oc.select:inference.posterior,theta}
+  taus: ${oc.select:inference.taus,null}
+  tau_min: ${oc.select:inference.tau_min,0.1}
+  tau_max: ${oc.select:inference.tau_max,10.0}
+  tau_count: ${oc.select:inference.tau_count,9}

@@ -11,3 +11,5 @@ tau_count: 9
 hazard: 0.0             # in [0, 1): after each episode the posterior is mixed toward the prior by this much
 update_every: episode   # episode | step (step needs eval.mode=rollout)
 emit: mean              # mean | map (of the marginal over theta)
+posterior: theta        # theta | joint: what posterior-reading policies act on (joint: adaptpool_risk's regrets
+                        # are then measured against x at each (theta, tau) of the grid)

@@ -7,9 +7,12 @@ uniform prior), from the same observations::
 
     log p(theta^k, tau_l | data) = sum_t log pi^x_{theta^k, tau_l}(a_t | x_t) + const
 
-and emits the posterior mean of theta (its marginal over tau); the marginal posterior over theta,
-``p(theta^k | data) = sum_l p(theta^k, tau_l | data)``, is its ``posterior`` (the grid and size the
-posterior-reading policies check: ``adaptpool_risk`` works unchanged).
+and emits the posterior mean of theta (its marginal over tau). Its ``posterior``, what the
+posterior-reading policies act on, is the marginal over theta,
+``p(theta^k | data) = sum_l p(theta^k, tau_l | data)`` (``posterior="theta"``: ``adaptpool_risk`` works
+unchanged, its regrets those of the model's x), or the joint posterior itself (``posterior="joint"``,
+entry ``k * L + l``: ``adaptpool_risk`` then weighs each candidate's regret against x at (theta^k, tau_l),
+:meth:`~rp_torchrl.policies.PosteriorPoolPolicy.from_grids`).
 
 With ``hazard`` h > 0 the posterior forgets, for partners that change type (``partner=switching``):
 after each episode it is mixed toward the prior, ``p <- (1 - h) p + h / (K L)``, the constant-hazard
@@ -41,6 +44,8 @@ from .bayes import EMIT_MODES, MAP_TIE_TOL, check_grid_points, partner_log_polic
 
 #: rows x joint grid points of one block of the chunked updates: ~32 MB of float64
 ROW_BLOCK_ELEMENTS = 1 << 22
+#: what ``posterior`` returns: the marginal over theta, or the joint posterior over (theta, tau)
+POSTERIOR_OVER = ("theta", "joint")
 
 
 def tau_grid(taus=None, *, tau_min: float = 0.1, tau_max: float = 10.0, tau_count: int = 9) -> torch.Tensor:
@@ -89,6 +94,8 @@ class BayesTauInference(TypeInference):
             every episode (0: the exact posterior of a stationary partner).
         update_every: "episode" or "step" (rollout mode).
         emit: "mean" (posterior mean of theta) or "map" (theta of the highest marginal posterior).
+        posterior: "theta" (the marginal over theta, K entries) or "joint" (K * L entries, ``k * L + l``):
+            what :meth:`posterior` returns and posterior-reading policies act on.
 
     State (TensorDict, batch [N]): ``log_weight`` (N, K * L), the unnormalised log posterior of the
     data taken in, and ``counts`` (N, C * A) of the episode in progress not yet taken in.
@@ -107,8 +114,10 @@ class BayesTauInference(TypeInference):
 
     def __init__(self, spec: GameSpec | None = None, *, grid_step: float = 0.1, grid_points=None, taus=None,
                  tau_min: float = 0.1, tau_max: float = 10.0, tau_count: int = 9, hazard: float = 0.0,
-                 update_every: str = "episode", emit: str = "mean"):
+                 update_every: str = "episode", emit: str = "mean", posterior: str = "theta"):
         super().__init__(spec)
+        if posterior not in POSTERIOR_OVER:
+            raise ValueError(f"inference.posterior must be one of {POSTERIOR_OVER}; got {posterior!r}")
         if update_every not in UPDATE_MODES:
             raise ValueError(f"inference.update_every must be one of {UPDATE_MODES}; got {update_every!r}")
         if emit not in EMIT_MODES:
@@ -119,15 +128,27 @@ class BayesTauInference(TypeInference):
         grid = (theta_grid(grid_step, name="inference.grid_step") if grid_points is None
                 else check_grid_points(grid_points))
         taus = tau_grid(taus, tau_min=tau_min, tau_max=tau_max, tau_count=tau_count)
-        self.posterior_size, self.num_taus = grid.shape[0], len(taus)
-        self.joint_size = self.posterior_size * self.num_taus
+        self.posterior_over, self.num_taus = posterior, len(taus)
+        self.joint_size = grid.shape[0] * self.num_taus
+        self.posterior_size = grid.shape[0] if posterior == "theta" else self.joint_size
         self.register_buffer("grid", grid)  # (K, 2)
         self.register_buffer("taus", taus)  # (L,)
         self.register_buffer("log_likelihood_table", joint_log_likelihood_table(grid, taus, self.spec))  # (CA, K L)
 
     def extra_repr(self) -> str:
-        return (f"K={self.posterior_size}, L={self.num_taus}, hazard={self.hazard}, "
-                f"update_every={self.update_every!r}, emit={self.emit!r}")
+        return (f"K={len(self.grid)}, L={self.num_taus}, hazard={self.hazard}, "
+                f"update_every={self.update_every!r}, emit={self.emit!r}, posterior={self.posterior_over!r}")
+
+    @property
+    def posterior_points(self) -> torch.Tensor:
+        """theta of each entry of :meth:`posterior`, (posterior_size, 2): the grid, or (joint) each grid
+        point once per tau."""
+        return self.grid if self.posterior_over == "theta" else self.grid.repeat_interleave(self.num_taus, 0)
+
+    @property
+    def posterior_taus(self) -> torch.Tensor | None:
+        """tau of each entry of :meth:`posterior` (joint), (K * L,); None for the marginal over theta."""
+        return None if self.posterior_over == "theta" else self.taus.repeat(len(self.grid))
 
     # --- state ---------------------------------------------------------------
     def init_state(self, batch_size: int, device=None) -> TensorDict:
@@ -191,7 +212,7 @@ class BayesTauInference(TypeInference):
                 marginal = self._marginal(current)
                 thetas[rows, j] = self._estimate_from(current, marginal)
                 if posteriors is not None:
-                    posteriors[rows, j] = marginal
+                    posteriors[rows, j] = marginal if self.posterior_over == "theta" else torch.softmax(current, -1)
             log_weight[rows] = current
         state["counts"].zero_()
         return state, thetas, posteriors
@@ -200,7 +221,7 @@ class BayesTauInference(TypeInference):
     def _marginal(self, log_weight: torch.Tensor) -> torch.Tensor:
         """``p(theta^k | data)``: the joint posterior summed over tau, (..., K)."""
         joint = torch.softmax(log_weight, dim=-1)
-        return joint.view(*joint.shape[:-1], self.posterior_size, self.num_taus).sum(-1)
+        return joint.view(*joint.shape[:-1], len(self.grid), self.num_taus).sum(-1)
 
     def _estimate_from(self, log_weight: torch.Tensor, marginal: torch.Tensor) -> torch.Tensor:
         grid = self.grid.to(log_weight.device)
@@ -210,19 +231,24 @@ class BayesTauInference(TypeInference):
 
     def joint_posterior(self, state: TensorDict) -> torch.Tensor:
         """``p(theta^k, tau_l | data)``, (N, K, L)."""
-        return torch.softmax(state["log_weight"], dim=-1).view(-1, self.posterior_size, self.num_taus)
+        return torch.softmax(state["log_weight"], dim=-1).view(-1, len(self.grid), self.num_taus)
 
     def tau_posterior(self, state: TensorDict) -> torch.Tensor:
         """``p(tau_l | data)``: the joint posterior summed over theta, (N, L)."""
         return self.joint_posterior(state).sum(1)
 
     def posterior(self, state: TensorDict) -> torch.Tensor:
-        """The marginal posterior over the theta grid, (N, K): what posterior-reading policies act on."""
-        return self._marginal(state["log_weight"])
+        """What posterior-reading policies act on: the marginal posterior over the theta grid, (N, K), or
+        the joint posterior (``posterior="joint"``), (N, K * L)."""
+        if self.posterior_over == "theta":
+            return self._marginal(state["log_weight"])
+        return torch.softmax(state["log_weight"], dim=-1)
 
     def estimate(self, state: TensorDict) -> torch.Tensor:
-        return self._estimate_from(state["log_weight"], self.posterior(state))
+        return self._estimate_from(state["log_weight"], self._marginal(state["log_weight"]))
 
     def estimate_and_posterior(self, state: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
-        posterior = self.posterior(state)
-        return self._estimate_from(state["log_weight"], posterior), posterior
+        log_weight = state["log_weight"]
+        marginal = self._marginal(log_weight)
+        posterior = marginal if self.posterior_over == "theta" else torch.softmax(log_weight, dim=-1)
+        return self._estimate_from(log_weight, marginal), posterior

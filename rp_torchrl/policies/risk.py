@@ -15,6 +15,11 @@ where ``regret[k, j] = G_{theta_k}(pi*_{theta_k}) - G_{theta_k}(pi_j)`` is exact
 total reward of one episode, docs/game.md) and computed once per (spec, grid, candidates), cached on
 disk. Scores within 1e-9 of the best tie and the lowest candidate index wins.
 
+Over a joint posterior on (theta, tau) (:class:`~rp_torchrl.inference.bayes_tau.BayesTauInference` with
+``posterior="joint"``) the rows are the pairs (theta_k, tau_l), ``k * L + l``, and ``regret`` is measured
+against x at that temperature: the best response to x's soft-Bellman table at (theta_k, tau_l) and each
+candidate's G against that table, so the rule weighs what the posterior says about x's rationality too.
+
 The choice is made once per episode (``update_every="episode"``, the default) or at every step
 (``update_every="step"``, for a posterior that changes every step: ``BayesInference(update_every="step")``
 in rollout mode). The exact evaluator holds theta_e and the posterior fixed per episode, where
@@ -23,6 +28,7 @@ both give the same choice.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 
@@ -137,6 +143,15 @@ def credible_worst_regret(posterior: torch.Tensor, regret: torch.Tensor, level: 
     return out
 
 
+def joint_regret_table(grid: torch.Tensor, taus: torch.Tensor, candidates: torch.Tensor, spec: GameSpec, *,
+                       cache_dir=None) -> torch.Tensor:
+    """``regret[k * L + l, j]``: :func:`g_regret_table` at x's temperature ``taus[l]``, (K * L, P): one
+    table per temperature (each cached), interleaved in the joint posterior's order."""
+    per_tau = [g_regret_table(grid, candidates, dataclasses.replace(spec, tau=float(tau)), cache_dir=cache_dir)
+               for tau in taus.tolist()]  # L x (K, P)
+    return torch.stack(per_tau, 1).reshape(-1, len(candidates))
+
+
 def g_regret_table(grid: torch.Tensor, candidates: torch.Tensor, spec: GameSpec, *, cache_dir=None,
                    progress=None) -> torch.Tensor:
     """``regret[k, j] = G_{theta_k}(pi*_{theta_k}) - G_{theta_k}(candidates[j])``, (K, P), exact.
@@ -165,6 +180,8 @@ class PosteriorPoolPolicy(TypeConditionedPolicy):
         level: mass of the credible set (minimax), in (0, 1].
         update_every: "episode" (choose at each episode's first step and hold) or "step".
         posterior_key: where the posterior is read from.
+        taus: (K,) x's temperature of each row, for a joint posterior over (theta, tau) (``grid`` then
+            holds each row's theta, see :func:`joint_regret_table`); None: rows are theta alone.
 
     In a rollout the first step of an episode is the one whose ``x_action`` is -1 (GatheringEnv
     writes it on every reset).
@@ -187,7 +204,7 @@ class PosteriorPoolPolicy(TypeConditionedPolicy):
 
     def __init__(self, grid: torch.Tensor, candidate_points: torch.Tensor, candidate_tables: torch.Tensor,
                  regret: torch.Tensor, *, spec: GameSpec | None = None, rule: str | None = None, level: float = 0.99,
-                 update_every: str = "episode", posterior_key: str = "theta_posterior", **keys):
+                 update_every: str = "episode", posterior_key: str = "theta_posterior", taus=None, **keys):
         super().__init__(spec, **keys)
         rule = self.default_rule if rule is None else rule
         if rule not in RULES:
@@ -205,6 +222,10 @@ class PosteriorPoolPolicy(TypeConditionedPolicy):
                              f"got {tuple(regret.shape)}")
         if not torch.isfinite(regret).all():
             raise ValueError("regret must be finite")
+        if taus is not None:
+            taus = torch.as_tensor(taus, dtype=torch.float64).reshape(-1)
+            if taus.shape != (K,) or not bool((taus > 0).all()):
+                raise ValueError(f"taus must hold one temperature > 0 per grid row ({K}); got {tuple(taus.shape)}")
         self.rule, self.level, self.update_every = rule, check_level(level), update_every
         self.posterior_key = posterior_key
         self.posterior_size = K
@@ -213,16 +234,19 @@ class PosteriorPoolPolicy(TypeConditionedPolicy):
         self.register_buffer("points", points)
         self.register_buffer("tables", candidate_tables.long())
         self.register_buffer("regret", regret.to(torch.float64))
+        self.register_buffer("taus", taus)  # None: rows are theta alone
         self._held: torch.Tensor | None = None  # the choice held through the current episode, per env row
 
     @classmethod
     def from_grids(cls, *, grid_step: float | None = None, grid_points=None, eps: float = 0.25,
                    spec: GameSpec | None = None, rule: str | None = None, level: float = 0.99,
-                   update_every: str = "episode", cache_dir=None, inference=None, **keys) -> "PosteriorPoolPolicy":
+                   update_every: str = "episode", cache_dir=None, inference=None, taus=None,
+                   **keys) -> "PosteriorPoolPolicy":
         """Candidates: the best responses of Theta_eps (eps = 0.1: all those of Theta_0.1). Posterior
         grid: the grid of ``inference`` where given, else ``grid_points``, else Theta_grid_step,
         else Theta_0.1 (BayesInference's default); ``grid_points`` / ``grid_step`` given together
-        with ``inference`` must match its grid."""
+        with ``inference`` must match its grid. ``taus`` (or an ``inference`` whose posterior is joint
+        over (theta, tau)): the rows are the pairs (theta_k, tau_l), regrets by :func:`joint_regret_table`."""
         spec = spec if spec is not None else GameSpec()
         grid_points_per_side(eps, "algo.eps")
         if grid_points is not None:
@@ -232,26 +256,46 @@ class PosteriorPoolPolicy(TypeConditionedPolicy):
         else:
             grid = None
         if inference is not None:
-            inference_grid = inference_posterior_grid(inference)
+            if getattr(inference, "posterior_taus", None) is not None:  # a joint posterior over (theta, tau)
+                taus = inference.taus.to(torch.float64).cpu()
+            inference_grid = getattr(inference, "grid", None)
+            inference_posterior_grid(inference)  # a clear error for a module without a posterior
             if grid is not None:
                 check_same_grid(grid, inference_grid)
-            grid = inference_grid
+            grid = inference_grid.to(torch.float64).cpu()
         if grid is None:
             grid = theta_grid(DEFAULT_GRID_STEP)
         points = theta_grid(eps)
         tables = best_responses(points, spec, cache_dir=cache_dir).policy
-        regret = g_regret_table(grid, tables, spec, cache_dir=cache_dir)
-        return cls(grid, points, tables, regret, spec=spec, rule=rule, level=level, update_every=update_every, **keys)
+        if taus is None:
+            regret, rows, row_taus = g_regret_table(grid, tables, spec, cache_dir=cache_dir), grid, None
+        else:
+            taus = torch.as_tensor(taus, dtype=torch.float64).reshape(-1)
+            regret = joint_regret_table(grid, taus, tables, spec, cache_dir=cache_dir)
+            rows, row_taus = grid.repeat_interleave(len(taus), 0), taus.repeat(len(grid))
+        return cls(rows, points, tables, regret, spec=spec, rule=rule, level=level, update_every=update_every,
+                   taus=row_taus, **keys)
 
     def extra_repr(self) -> str:
         level = f", level={self.level}" if self.rule == "minimax" else ""
+        joint = "" if self.taus is None else f", joint over (theta, tau): {len(torch.unique(self.taus))} taus"
         return (f"rule={self.rule!r}{level}, update_every={self.update_every!r}, K={len(self.grid)}, "
-                f"P={len(self.points)}")
+                f"P={len(self.points)}{joint}")
 
     # --- checks --------------------------------------------------------------
     def check_inference(self, inference) -> None:
-        """Refuse an inference module whose posterior grid is not this policy's regret-table grid."""
+        """Refuse an inference module whose posterior rows are not this policy's regret-table rows: the
+        same theta grid, and the same temperatures for a joint posterior over (theta, tau)."""
+        theirs = getattr(inference, "posterior_taus", None)
+        if (self.taus is None) != (theirs is None):
+            raise ValueError("the regret table is over " + ("(theta, tau)" if self.taus is not None else "theta")
+                             + " but the inference module's posterior is over "
+                             + ("(theta, tau)" if theirs is not None else "theta")
+                             + ": pair algo=adaptpool_risk / adaptpool_minimax with inference.posterior=joint "
+                               "only through the config (it reads inference.taus)")
         check_same_grid(self.grid, inference_posterior_grid(inference))
+        if theirs is not None and (self.taus - theirs.to(self.taus)).abs().amax().item() > 1e-12:
+            raise ValueError("the regret table's temperatures differ from the inference module's inference.taus")
 
     # --- the rule ------------------------------------------------------------
     @property
@@ -281,6 +325,10 @@ class PosteriorPoolPolicy(TypeConditionedPolicy):
         """What the rule plays when the posterior is certain: all mass on the grid point nearest
         each theta (N, 2). The evaluator and the env path use the posterior instead."""
         nearest = nearest_grid_index(check_theta(theta).to(self.grid.device), self.grid)
+        if self.taus is not None:  # joint rows: the nearest theta at the temperature nearest the model's x
+            L = len(torch.unique(self.taus))
+            tau = int((self.taus[:L].log() - math.log(self.spec.tau)).abs().argmin())
+            nearest = nearest - nearest % L + tau  # rows k * L + l; nearest_grid_index gives the first of its k
         certain = torch.nn.functional.one_hot(nearest, len(self.grid)).to(torch.float64)
         return self.tables[self.pick(certain)]
 
@@ -317,8 +365,9 @@ class PosteriorPoolPolicy(TypeConditionedPolicy):
 
 
 def inference_posterior_grid(inference) -> torch.Tensor:
-    """The grid (K, 2) of an inference module's posterior; a clear error for a module without one."""
-    grid = getattr(inference, "grid", None)
+    """theta of each entry of an inference module's posterior, (posterior_size, 2): its grid, or for a
+    joint posterior over (theta, tau) each grid point once per tau; a clear error for a module without one."""
+    grid = getattr(inference, "posterior_points", getattr(inference, "grid", None))
     if getattr(inference, "posterior_size", None) is None or grid is None:
         raise ValueError(f"a posterior policy needs an inference module with a posterior over a grid "
                          f"(e.g. inference=bayes); {type(inference).__name__} has none")
