@@ -260,7 +260,7 @@ def test_scoring_a_subset_of_episodes_changes_nothing_else(tmp_path):
 
 
 # ------------------------------------------------------------------ sweeps
-@pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
+@pytest.mark.parametrize("launcher", ["joblib", pytest.param("submitit_local", marks=pytest.mark.slow)])
 def test_a_two_job_sweep_runs_through_the_launcher(tmp_path, launcher):
     train(tmp_path, f"launcher={launcher}", "algo=adaptpool_1,oracle", "logger=tensorboard", *TINY, sweep=True)
     jobs = sorted(p.name for p in (tmp_path / "sweep").iterdir() if (p / "results.npz").exists())
@@ -270,7 +270,7 @@ def test_a_two_job_sweep_runs_through_the_launcher(tmp_path, launcher):
     assert {p.relative_to(sweep).parts[0] for p in sweep.rglob("events.out.tfevents.*")} == set(jobs)
 
 
-@pytest.mark.parametrize("launcher", ["basic", "joblib"])
+@pytest.mark.parametrize("launcher", [pytest.param("basic", marks=pytest.mark.slow), "joblib"])
 def test_a_failed_job_does_not_take_the_sweep_down(tmp_path, launcher):
     """One job of the sweep fails (its config is bad): it records why in failed.json, the other job
     still runs to its results, and the sweep ends with exit status 1 and a line naming the failed job."""
