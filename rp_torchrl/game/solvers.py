@@ -4,6 +4,7 @@
   iteration with exact evaluation (a linear solve), ties broken toward the lowest action.
 * ``discounted_return``: ``J(pi) = E[sum_{t>=1} gamma^(t-1) R(s_t)]`` from the start, exact.
 * ``episode_return``: ``G(pi) = E[sum_{t=1}^{H} R(s_t)]``, the expected total reward of an episode.
+* ``episode_optimum``: the largest G of any policy, stationary or not (finite-horizon backward induction).
 
 Policies are deterministic tables (B, S) of action ids or stochastic tables (B, S, A).
 
@@ -14,6 +15,7 @@ the episode total its experiments report.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import torch
@@ -90,6 +92,28 @@ def episode_return(mdp: TabularMDP, policy: torch.Tensor, horizon: int) -> torch
     Exact forward propagation of the state distribution ``d_{t+1} = d_t P_pi`` from ``D_0``.
     """
     return mdp.episode_totals(policy_probs(policy, mdp.num_actions), horizon)
+
+
+def episode_optimum(mdp: TabularMDP, horizon: int) -> torch.Tensor:
+    """``max over every policy of G = sum_{t=1}^{H} E[R(s_t)]``, (B,): backward induction without discount,
+    ``V_1 = R``, ``V_{k+1} = R + max_a sum_s' T(s'|s, a) V_k(s')``, then ``D_0 . V_H``.
+
+    The maximum over all policies, history-dependent or not, of a finite-horizon MDP is attained by a
+    Markov (time-dependent) one (Puterman, *Markov Decision Processes*, 1994, Thm 4.4.2), so no stationary
+    table, the best response included, has a larger G: ``episode_optimum >= episode_return(pi)``.
+
+    Examples:
+        >>> from rp_torchrl.game import GameSpec, gathering_mdp
+        >>> spec = GameSpec(horizon=20)
+        >>> mdp = gathering_mdp(torch.tensor([[1.0, -1.0]], dtype=torch.float64), spec)
+        >>> bool(episode_optimum(mdp, spec.horizon) >= episode_return(mdp, best_response(mdp).policy, spec.horizon))
+        True
+    """
+    undiscounted = dataclasses.replace(mdp, gamma=1.0)
+    v = undiscounted.reward.to(torch.float64)
+    for _ in range(horizon - 1):
+        v = undiscounted.backup(v).amax(-1)
+    return (undiscounted.start * v).sum(-1)
 
 
 def best_response(mdp: TabularMDP, max_iter: int = 100, tie_tol: float = TIE_TOL,

@@ -4,7 +4,9 @@ Ghosh, Tschiatschek, Mahdavi, Singla, *Towards Deployment of Robust AI Agents fo
 Partnerships*, arXiv:1910.02330: the constants of Theorem 2 (:mod:`.constants`), its bound, the
 appendix's Lemma 1 and their repaired forms (:mod:`.bound`), small MDPs on which the bound as stated fails
 (:mod:`.proof`), and Theorem 1's instance (:mod:`.theorem1`). ``python -m rp_torchrl.theory`` writes
-all of it to one JSON (:mod:`.summary`).
+all of it to one JSON (:mod:`.summary`). Beyond the paper, :mod:`.two_point` bounds from below the
+worst-case regret that any agent learning the type from x's actions must pay against a partner population
+(``python -m rp_torchrl.theory.two_point``).
 """
 
 from .bound import (Constants, check_grid, check_lemma, corrected_bound, eps_below_trivial, lemma_bound,
