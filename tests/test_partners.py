@@ -27,6 +27,7 @@ from rp_torchrl.game.partners import (EpsilonOptimalPartner, OffGridPartner, Rep
 from rp_torchrl.game.sampling import PartnerSampler
 from rp_torchrl.game.tables import optimal_values
 from rp_torchrl.inference import BayesInference, FixedInference, MCEIRLInference, inference_pass
+from rp_torchrl.inference.base import TypeInference
 from rp_torchrl.inference.bayes_tau import BayesTauInference, tau_grid
 from rp_torchrl.inference.run import population_episodes, streamed_episodes
 from rp_torchrl.policies import PoolPolicy
@@ -311,8 +312,9 @@ def test_run_episodes_equals_the_step_by_step_life_cycle_with_forgetting():
     module = BayesTauInference(SPEC, grid_step=1.0, taus=[0.5, 2.0], hazard=0.3)
     cells, actions = _episodes(SoftBellmanPartner().policies(torch.tensor([[1.0, 0.0]]), SPEC), 4, seed=1)
     batched = module.run_episodes(module.init_state(1), cells, actions, with_posterior=True)
-    stepwise = super(BayesTauInference, module).run_episodes(module.init_state(1), cells.long(), actions.long(),
-                                                             with_posterior=True)
+    # TypeInference's default: start_episode, observe_episode, end_episode and the estimate, episode by episode
+    stepwise = TypeInference.run_episodes(module, module.init_state(1), cells.long(), actions.long(),
+                                          with_posterior=True)
     torch.testing.assert_close(batched[1], stepwise[1], rtol=0, atol=1e-10)
     torch.testing.assert_close(batched[2], stepwise[2], rtol=0, atol=1e-10)
 

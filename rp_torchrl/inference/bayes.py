@@ -101,6 +101,10 @@ class BayesInference(TypeInference):
         [1.0, -1.0]
     """
 
+    #: the state's key of the summed log-likelihood of each grid point (a subclass that forgets keeps a
+    #: log posterior weight instead)
+    state_key = "log_likelihood"
+
     def __init__(self, spec: GameSpec | None = None, *, grid_step: float = 0.1, grid_points=None,
                  update_every: str = "episode", emit: str = "mean"):
         super().__init__(spec)
@@ -113,20 +117,24 @@ class BayesInference(TypeInference):
             grid = theta_grid(grid_step, name="inference.grid_step")
         else:
             grid = check_grid_points(grid_points)
-        self.posterior_size = grid.shape[0]
         self.register_buffer("grid", grid)  # (K, 2)
+        # row c * A + a: log-likelihood of "x took a in cell c" under every point of the posterior's grid
+        self.register_buffer("log_likelihood_table", self._log_likelihood_table(grid))  # (C * A, points)
+        self.posterior_size = grid.shape[0]
+
+    def _log_likelihood_table(self, grid: torch.Tensor) -> torch.Tensor:
+        """``log pi^x_theta(a | c)``, row ``c * A + a``, one column per grid point: (C * A, K)."""
         log_pi = partner_log_policy(grid, self.spec)  # (K, C, A)
-        # row c * A + a: log-likelihood of "x took a in cell c" under every grid point
-        self.register_buffer("log_likelihood_table", log_pi.permute(1, 2, 0).reshape(-1, grid.shape[0]).contiguous())
+        return log_pi.permute(1, 2, 0).reshape(-1, grid.shape[0]).contiguous()
 
     def extra_repr(self) -> str:
         return f"K={self.posterior_size}, update_every={self.update_every!r}, emit={self.emit!r}"
 
     # --- state ---------------------------------------------------------------
     def init_state(self, batch_size: int, device=None) -> TensorDict:
-        K, CA = self.posterior_size, self.log_likelihood_table.shape[0]
-        return TensorDict(log_likelihood=torch.zeros(batch_size, K, dtype=torch.float64, device=device),
-                          counts=torch.zeros(batch_size, CA, dtype=torch.float64, device=device),
+        CA, points = self.log_likelihood_table.shape
+        return TensorDict({self.state_key: torch.zeros(batch_size, points, dtype=torch.float64, device=device),
+                           "counts": torch.zeros(batch_size, CA, dtype=torch.float64, device=device)},
                           batch_size=[batch_size], device=device)
 
     def start_episode(self, state: TensorDict, mask: torch.Tensor) -> TensorDict:
@@ -141,7 +149,7 @@ class BayesInference(TypeInference):
                 mask: torch.Tensor | None = None) -> TensorDict:
         """Take in one step: ``log_likelihood += log pi(a_t | x_t)`` now ("step") or at episode end."""
         check_trajectories(x_cell, x_action, self.spec.num_cells)
-        take_in_step(state, "log_likelihood", self.log_likelihood_table, self._pair_index(x_cell, x_action),
+        take_in_step(state, self.state_key, self.log_likelihood_table, self._pair_index(x_cell, x_action),
                      mask, now=self.update_every == "step")
         return state
 
@@ -158,16 +166,22 @@ class BayesInference(TypeInference):
             self._apply_counts(state, torch.ones(state.batch_size[0], dtype=torch.bool, device=counts.device))
         return state
 
-    def _apply_counts(self, state: TensorDict, mask: torch.Tensor) -> None:
-        """``log_likelihood += counts @ log_likelihood_table`` for the masked rows; counts back to 0."""
+    def _apply_counts(self, state: TensorDict, mask: torch.Tensor, *, episode_ends: bool = False) -> None:
+        """``log_likelihood += counts @ log_likelihood_table`` for the masked rows; counts back to 0. At an
+        episode's end the rows then take the between-episodes step (:meth:`_between_episodes`)."""
         rows = mask.reshape(-1).nonzero()[:, 0]
         if len(rows):
             counts = state["counts"][rows]
-            state["log_likelihood"][rows] += counts @ self.log_likelihood_table.to(counts.device)
+            log_weight = state[self.state_key][rows] + counts @ self.log_likelihood_table.to(counts.device)
+            state[self.state_key][rows] = self._between_episodes(log_weight) if episode_ends else log_weight
             state["counts"][rows] = 0.0
 
+    def _between_episodes(self, log_weight: torch.Tensor) -> torch.Tensor:
+        """What happens to the log weights between two episodes: nothing, for a stationary partner."""
+        return log_weight
+
     def end_episode(self, state: TensorDict, mask: torch.Tensor) -> TensorDict:
-        self._apply_counts(state, mask)
+        self._apply_counts(state, mask, episode_ends=True)
         return state
 
     def run_episodes(self, state: TensorDict, x_cells: torch.Tensor, x_actions: torch.Tensor, *,

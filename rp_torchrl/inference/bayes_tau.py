@@ -38,9 +38,8 @@ import torch
 from tensordict import TensorDict
 
 from ..game.solvers import first_argmin
-from ..game.spec import NUM_ACTIONS, GameSpec, theta_grid
-from .base import UPDATE_MODES, TypeInference, check_trajectories
-from .bayes import EMIT_MODES, MAP_TIE_TOL, check_grid_points, partner_log_policy, take_in_step
+from ..game.spec import NUM_ACTIONS, GameSpec
+from .bayes import MAP_TIE_TOL, BayesInference, partner_log_policy
 
 #: rows x joint grid points of one block of the chunked updates: ~32 MB of float64
 ROW_BLOCK_ELEMENTS = 1 << 22
@@ -83,8 +82,12 @@ def joint_log_likelihood_table(grid: torch.Tensor, taus: torch.Tensor, spec: Gam
     return _joint_table(spec, tuple(grid.reshape(-1).tolist()), tuple(taus.tolist())).clone()
 
 
-class BayesTauInference(TypeInference):
+class BayesTauInference(BayesInference):
     """Posterior over the joint grid of (theta, tau) from x's actions; see the module docstring.
+
+    A :class:`~rp_torchrl.inference.BayesInference` whose table has a column per (theta, tau) pair and
+    whose log weights are mixed toward the prior between episodes (``hazard``); it takes in steps and
+    episodes as its parent does.
 
     Args:
         spec: the game (its ``tau`` is not used: the grid's temperatures are).
@@ -112,28 +115,25 @@ class BayesTauInference(TypeInference):
         torch.Size([2, 2, 2])
     """
 
+    state_key = "log_weight"
+
     def __init__(self, spec: GameSpec | None = None, *, grid_step: float = 0.1, grid_points=None, taus=None,
                  tau_min: float = 0.1, tau_max: float = 10.0, tau_count: int = 9, hazard: float = 0.0,
                  update_every: str = "episode", emit: str = "mean", posterior: str = "theta"):
-        super().__init__(spec)
         if posterior not in POSTERIOR_OVER:
             raise ValueError(f"inference.posterior must be one of {POSTERIOR_OVER}; got {posterior!r}")
-        if update_every not in UPDATE_MODES:
-            raise ValueError(f"inference.update_every must be one of {UPDATE_MODES}; got {update_every!r}")
-        if emit not in EMIT_MODES:
-            raise ValueError(f"inference.emit must be one of {EMIT_MODES}; got {emit!r}")
         if isinstance(hazard, bool) or not isinstance(hazard, (int, float)) or not 0.0 <= hazard < 1.0:
             raise ValueError(f"inference.hazard must be a number in [0, 1); got {hazard!r}")
-        self.update_every, self.emit, self.hazard = update_every, emit, float(hazard)
-        grid = (theta_grid(grid_step, name="inference.grid_step") if grid_points is None
-                else check_grid_points(grid_points))
-        taus = tau_grid(taus, tau_min=tau_min, tau_max=tau_max, tau_count=tau_count)
-        self.posterior_over, self.num_taus = posterior, len(taus)
-        self.joint_size = grid.shape[0] * self.num_taus
-        self.posterior_size = grid.shape[0] if posterior == "theta" else self.joint_size
-        self.register_buffer("grid", grid)  # (K, 2)
-        self.register_buffer("taus", taus)  # (L,)
-        self.register_buffer("log_likelihood_table", joint_log_likelihood_table(grid, taus, self.spec))  # (CA, K L)
+        # the temperatures first: the parent builds the table from them (:meth:`_log_likelihood_table`)
+        self._tau_values = tuple(tau_grid(taus, tau_min=tau_min, tau_max=tau_max, tau_count=tau_count).tolist())
+        super().__init__(spec, grid_step=grid_step, grid_points=grid_points, update_every=update_every, emit=emit)
+        self.hazard, self.posterior_over, self.num_taus = float(hazard), posterior, len(self._tau_values)
+        self.register_buffer("taus", torch.tensor(self._tau_values, dtype=torch.float64))  # (L,)
+        self.joint_size = self.log_likelihood_table.shape[1]
+        self.posterior_size = len(self.grid) if posterior == "theta" else self.joint_size
+
+    def _log_likelihood_table(self, grid: torch.Tensor) -> torch.Tensor:
+        return joint_log_likelihood_table(grid, torch.tensor(self._tau_values, dtype=torch.float64), self.spec)
 
     def extra_repr(self) -> str:
         return (f"K={len(self.grid)}, L={self.num_taus}, hazard={self.hazard}, "
@@ -150,37 +150,9 @@ class BayesTauInference(TypeInference):
         """tau of each entry of :meth:`posterior` (joint), (K * L,); None for the marginal over theta."""
         return None if self.posterior_over == "theta" else self.taus.repeat(len(self.grid))
 
-    # --- state ---------------------------------------------------------------
-    def init_state(self, batch_size: int, device=None) -> TensorDict:
-        CA = self.log_likelihood_table.shape[0]
-        return TensorDict(log_weight=torch.zeros(batch_size, self.joint_size, dtype=torch.float64, device=device),
-                          counts=torch.zeros(batch_size, CA, dtype=torch.float64, device=device),
-                          batch_size=[batch_size], device=device)
-
-    def start_episode(self, state: TensorDict, mask: torch.Tensor) -> TensorDict:
-        state["counts"][mask] = 0.0
-        return state
-
-    def observe(self, state: TensorDict, t: torch.Tensor, x_cell: torch.Tensor, x_action: torch.Tensor,
-                mask: torch.Tensor | None = None) -> TensorDict:
-        """Take in one step: now ("step") or at the episode's end ("episode")."""
-        check_trajectories(x_cell, x_action, self.spec.num_cells)
-        pair = x_cell.long() * NUM_ACTIONS + x_action.long()
-        take_in_step(state, "log_weight", self.log_likelihood_table, pair, mask, now=self.update_every == "step")
-        return state
-
-    def end_episode(self, state: TensorDict, mask: torch.Tensor) -> TensorDict:
-        rows = mask.reshape(-1).nonzero()[:, 0]
-        if len(rows):
-            counts = state["counts"][rows]
-            log_weight = state["log_weight"][rows] + counts @ self.log_likelihood_table.to(counts.device)
-            state["log_weight"][rows] = self._forget(log_weight)
-            state["counts"][rows] = 0.0
-        return state
-
-    def _forget(self, log_weight: torch.Tensor) -> torch.Tensor:
-        """The between-episodes mixing toward the uniform prior (identity for hazard 0): the result is a
-        normalised log posterior, ``log((1 - h) softmax(w) + h / (K L))``."""
+    def _between_episodes(self, log_weight: torch.Tensor) -> torch.Tensor:
+        """The mixing toward the uniform prior (identity for hazard 0): the result is a normalised log
+        posterior, ``log((1 - h) softmax(w) + h / (K L))``."""
         if self.hazard == 0.0:
             return log_weight
         log_post = torch.log_softmax(log_weight, dim=-1)
@@ -208,7 +180,7 @@ class BayesTauInference(TypeInference):
             running = counts[rows] @ table  # (b, n, K L): each episode's log-likelihood
             current = log_weight[rows]
             for j in range(n):
-                current = self._forget(current + running[:, j])
+                current = self._between_episodes(current + running[:, j])
                 marginal = self._marginal(current)
                 thetas[rows, j] = self._estimate_from(current, marginal)
                 if posteriors is not None:

@@ -60,7 +60,7 @@ def reference_pass(modules: dict[str, MCEIRLInference | BayesInference], x_cells
     N, E, _ = x_cells.shape
     state, out = {}, {}
     for name, m in modules.items():
-        if not isinstance(m, (MCEIRLInference, BayesInference)):
+        if type(m) not in (MCEIRLInference, BayesInference):  # exactly: a subclass may keep another state
             raise TypeError(f"reference_pass knows MCEIRLInference and BayesInference; got {type(m).__name__}")
         if isinstance(m, MCEIRLInference):
             state[name] = (m.init_theta.expand(N, 2).clone(), None)  # (theta, soft V: none before the first solve)
