@@ -27,7 +27,14 @@ from __future__ import annotations
 import torch
 
 from .kernels import single_agent_kernel
+from .solvers import first_argmin
 from .spec import NUM_ACTIONS, GameSpec
+
+
+#: masses (in units of one column) closer than this count as equal in :func:`alias_table`: x's tables of
+#: one type solved in different batches differ by up to ~1e-9 here, well below it, and a law's error from
+#: it (< 1e-7 per outcome) is far below what any sample can show
+ALIAS_TOL = 1e-7
 
 
 def alias_table(probs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -41,16 +48,26 @@ def alias_table(probs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     fills as many open under-full columns as its surplus covers (the last of them may use it up,
     and the donor then becomes under-full itself), so a pass closes many columns and the number
     of passes is about the number of over-full columns, not M.
+
+    The table is a function of the law, not of its round-off: x's tables have exact ties (a move into
+    a wall is a "stay"), and the same law computed in another batch differs in its last digits. So every
+    choice of the sweep reads the masses to ``ALIAS_TOL``: the fullest column is the lowest-index one within
+    it of the top, a column within it of full is full, and a donor covers a column only if its surplus
+    exceeds the deficits before by more than it. Laws that differ by round-off then get the same table up to
+    the round-off in ``accept``, and the same uniforms draw the same outcomes from them.
     """
     R, M = probs.shape
     scaled = probs.to(torch.float64) * M  # (R, M) mass still to place, in units of one column
     open_ = torch.ones(R, M, dtype=torch.bool, device=probs.device)
     donor_plus_one = torch.zeros(R, M, dtype=torch.long, device=probs.device)  # 0: not filled by another column
     for _ in range(M):
-        deficit = (1.0 - scaled).clamp_(min=0.0) * open_  # (R, M), > 0 exactly for the open under-full columns
-        top, donor = (scaled * open_).max(1, keepdim=True)  # the fullest open column of each row, (R, 1)
+        deficit = (1.0 - scaled).clamp_(min=0.0) * open_  # (R, M), > 0 for the open under-full columns ...
+        deficit = torch.where(deficit > ALIAS_TOL, deficit, 0.0)  # ... that are not full up to round-off
+        mass = torch.where(open_, scaled, -1.0)  # closed columns are never donors
+        donor = first_argmin(-mass, ALIAS_TOL)[:, None]  # the fullest open column, lowest index among ties, (R, 1)
+        top = scaled.gather(1, donor)  # (R, 1)
         before = deficit.cumsum(1) - deficit  # deficits of the under-full columns to its left
-        take = (deficit > 0) & (before < top - 1.0)  # no over-full column (top <= 1): none; else at least one
+        take = (deficit > 0) & (before < top - 1.0 - ALIAS_TOL)  # no over-full column (top <= 1): none
         if not take.any():
             break
         donor_plus_one += take * (donor + 1)
