@@ -6,7 +6,7 @@ import torch
 from tensordict import TensorDict
 
 from rp_torchrl.envs import GatheringEnv, GridTheta
-from rp_torchrl.game import GameSpec, joint_reward, single_agent_kernel, soft_bellman_policy
+from rp_torchrl.game import GameSpec, joint_reward, single_agent_kernel, soft_bellman_policy, theta_grid
 from rp_torchrl.game.sampling import (MoveTable, PartnerSampler, alias_table, kernel_move_table, partner_joint_law,
                                       partner_move_table)
 
@@ -58,6 +58,26 @@ def test_alias_table_is_exact_on_degenerate_rows():
     law = accept / 4 + torch.zeros_like(probs).scatter_add(1, alias, (1 - accept) / 4)
     torch.testing.assert_close(law, probs, rtol=0, atol=1e-15)
     assert (accept[probs == 0] == 0).all()
+
+
+def test_alias_tables_and_draws_do_not_depend_on_round_off():
+    """x's tables have exact ties (a move into a wall is a stay); the same law with its last digits changed,
+    as another batch or CPU computes it, gets the same alias structure and draws the same outcomes."""
+    spec = GameSpec()
+    policy = soft_bellman_policy(theta_grid(0.5), spec).policy  # (25, C, A)
+    g = torch.Generator().manual_seed(0)
+    noisy = policy * (1 + 1e-10 * torch.randn(policy.shape, generator=g, dtype=torch.float64))
+    noisy = noisy / noisy.sum(-1, keepdim=True)
+    accept, alias = alias_table(policy.reshape(-1, 5))
+    accept_noisy, alias_noisy = alias_table(noisy.reshape(-1, 5))
+    assert torch.equal(alias, alias_noisy) and (accept - accept_noisy).abs().max() < 1e-8
+    rows = torch.arange(25).repeat_interleave(4)
+    draws = [PartnerSampler(p, spec).sample(rows, torch.Generator().manual_seed(1)) for p in (policy, noisy)]
+    assert torch.equal(draws[0][0], draws[1][0]) and torch.equal(draws[0][1], draws[1][1])
+    # the same types solved in another batch: here their tables differ in the last digits
+    again = soft_bellman_policy(theta_grid(0.5)[rows], spec).policy
+    cells, actions = PartnerSampler(again, spec).sample(torch.arange(len(rows)), torch.Generator().manual_seed(1))
+    assert torch.equal(cells, draws[0][0]) and torch.equal(actions, draws[0][1])
 
 
 def test_partner_table_holds_the_joint_law_of_action_and_move():
