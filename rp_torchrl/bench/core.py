@@ -10,6 +10,8 @@ from typing import Any, Callable
 
 import torch
 
+from ..game.native import cpu_model
+
 
 @dataclass
 class BenchContext:
@@ -112,6 +114,7 @@ def machine_info(ctx: BenchContext) -> dict[str, Any]:
         "python": platform.python_version(),
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
+        "cpu": cpu_model(),
         "device": str(ctx.device),
         "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
     }

@@ -100,6 +100,16 @@ def _cpu_identity() -> str:
         return f"{platform.machine()} {platform.processor()}"
 
 
+def cpu_model() -> str:
+    """The CPU's model and its widest x86 vector extension, e.g. ``"AMD EPYC (avx2)"`` (bench records)."""
+    fields = {key.strip(): value for key, value in (line.split(":", 1) for line in _cpu_identity().splitlines()
+                                                     if ":" in line)}
+    model = fields.get("model name", platform.processor() or platform.machine()).strip()
+    flags = set(fields.get("flags", "").split())
+    vector = next((f for f in ("avx512f", "avx2", "avx", "sse4_2") if f in flags), None)
+    return f"{model} ({vector})" if vector else model
+
+
 def _load() -> ctypes.CDLL:
     cc = _compiler()
     version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
