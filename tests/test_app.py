@@ -260,7 +260,9 @@ def test_scoring_a_subset_of_episodes_changes_nothing_else(tmp_path):
 
 
 # ------------------------------------------------------------------ sweeps
-@pytest.mark.parametrize("launcher", ["joblib", pytest.param("submitit_local", marks=pytest.mark.slow)])
+# both slow: the failed-job sweep below runs the joblib one with a TensorBoard log per job, in the default suite
+@pytest.mark.parametrize("launcher", [pytest.param("joblib", marks=pytest.mark.slow),
+                                      pytest.param("submitit_local", marks=pytest.mark.slow)])
 def test_a_two_job_sweep_runs_through_the_launcher(tmp_path, launcher):
     train(tmp_path, f"launcher={launcher}", "algo=adaptpool_1,oracle", "logger=tensorboard", *TINY, sweep=True)
     jobs = sorted(p.name for p in (tmp_path / "sweep").iterdir() if (p / "results.npz").exists())
@@ -273,13 +275,15 @@ def test_a_two_job_sweep_runs_through_the_launcher(tmp_path, launcher):
 @pytest.mark.parametrize("launcher", [pytest.param("basic", marks=pytest.mark.slow), "joblib"])
 def test_a_failed_job_does_not_take_the_sweep_down(tmp_path, launcher):
     """One job of the sweep fails (its config is bad): it records why in failed.json, the other job
-    still runs to its results, and the sweep ends with exit status 1 and a line naming the failed job."""
+    still runs to its results (with its own TensorBoard log under the sweep), and the sweep ends with
+    exit status 1 and a line naming the failed job."""
     tiny = [t for t in TINY if not t.startswith("eval.runs")]
-    proc = train(tmp_path, f"launcher={launcher}", "algo=adaptpool_1", "eval.runs=0,1", "logger=none", *tiny,
+    proc = train(tmp_path, f"launcher={launcher}", "algo=adaptpool_1", "eval.runs=0,1", "logger=tensorboard", *tiny,
                  sweep=True, check=False)
     sweep = tmp_path / "sweep"
     assert proc.returncode == 1, proc.stderr[-3000:]
     assert (sweep / "1_adaptpool_1" / "results.npz").is_file()
+    assert {p.relative_to(sweep).parts[0] for p in sweep.rglob("events.out.tfevents.*")} == {"1_adaptpool_1"}
     failed = json.loads((sweep / "0_adaptpool_1" / "failed.json").read_text())
     assert failed["error"] == "config error: eval.runs must be an integer >= 1; got 0"
     assert "1 job(s) of the sweep failed" in proc.stderr and "0_adaptpool_1: config error" in proc.stderr
@@ -366,6 +370,7 @@ def test_logger_wandb_runs_offline_through_torchrl_without_an_account(tmp_path):
     assert len(runs) == 1 and b"eval/regret_worst" in runs[0].read_bytes()  # the evaluation's scalars
 
 
+@pytest.mark.slow  # four runs of train.py, 25 to 30 s
 def test_a_finished_run_is_kept_when_run_again_and_rerun_redoes_it(tmp_path):
     """Running a sweep again into its folder redoes only the jobs that did not finish: a run folder
     that holds a finished run of the same config is kept as it is; rerun=true runs it again; another

@@ -51,6 +51,8 @@ def results(folder: Path) -> dict:
         return {k: data[k] for k in data.files}
 
 
+@pytest.mark.slow  # 30 to 40 s; the default suite keeps the trainer's own resume (test_dqn) and the test
+# phase's (below: stopped in its inference pass, in a rollout, a damaged state)
 def test_a_run_killed_in_training_and_in_the_test_phase_resumes_to_identical_results(tmp_path):
     finish(start(tmp_path, "whole"))  # the uninterrupted run (and the shared cache)
     run = tmp_path / "killed"
