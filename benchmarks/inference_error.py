@@ -1,4 +1,4 @@
-"""Inference error of MCE-IRL and of the Bayesian posterior over the test types (issue 3, docs/game.md).
+"""Inference error of MCE-IRL and of the Bayesian posterior over the test types (docs/game.md).
 
 For every theta_test in Theta_step (default Theta_0.1, 441 types) and R independent runs, x
 plays E episodes (sampled on its own: x ignores y); both modules see the same episodes. For

@@ -1,6 +1,6 @@
 """Quality of agent y's policies with the TRUE theta supplied, over the test types Theta_0.1.
 
-Score of a policy psi at a type theta (issue 4):
+Score of a policy psi at a type theta:
 
     score(theta) = (G_theta(psi(., theta)) - G_theta(uniform)) / (G_theta(pi*_theta) - G_theta(uniform))
 

@@ -1,4 +1,4 @@
-"""Inference of the partner's type (issue 3): MCE-IRL, Bayes over a grid, x's sampler, one interface.
+"""Inference of the partner's type: MCE-IRL, Bayes over a grid, x's sampler, one interface.
 
 Every threshold below was measured first (seeds fixed; the margins are stated where they are
 asserted). Expensive simulations are shared through module-scoped fixtures.
