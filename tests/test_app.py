@@ -177,9 +177,12 @@ def test_bad_config_is_refused_before_any_work(overrides, message):
     assert message in str(err.value)
 
 
-@pytest.mark.parametrize("override, message", [("eval.runs=0", "eval.runs must be an integer >= 1; got 0"),
-                                               ("env.gamma=1.5", "env.gamma must be in [0, 1); got 1.5"),
-                                               ("eval.shard=0/3", "eval.shard must be null or 'I/N'")])
+# one field end to end in the default suite (a run of train.py each); every field's message is checked
+# in-process by tests/test_config_errors.py
+@pytest.mark.parametrize("override, message", [
+    ("eval.runs=0", "eval.runs must be an integer >= 1; got 0"),
+    pytest.param("env.gamma=1.5", "env.gamma must be in [0, 1); got 1.5", marks=pytest.mark.slow),
+    pytest.param("eval.shard=0/3", "eval.shard must be null or 'I/N'", marks=pytest.mark.slow)])
 def test_a_bad_field_is_one_line_without_a_traceback(tmp_path, override, message):
     proc = train(tmp_path, *TINY, override, check=False)
     assert proc.returncode == 2, proc.stderr[-2000:]
@@ -363,6 +366,7 @@ def test_logger_csv_writes_its_scalars_and_the_run_succeeds(tmp_path):
     assert list((tmp_path / "run").rglob("regret_worst.csv")) and (tmp_path / "run" / "results.npz").is_file()
 
 
+@pytest.mark.slow  # an optional extra (pip install -e ".[wandb]"); csv and tensorboard stay in the default suite
 def test_logger_wandb_runs_offline_through_torchrl_without_an_account(tmp_path):
     proc = train(tmp_path, "algo=adaptpool_1", "logger=wandb", *TINY)
     assert proc.returncode == 0
