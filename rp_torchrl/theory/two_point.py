@@ -100,7 +100,8 @@ def episode_kl(policies: torch.Tensor, spec: GameSpec) -> torch.Tensor:
     for i in range(len(pi)):
         terms = pi[i][None] * (log_pi[i][None] - log_pi)  # (K, C, A)
         terms = torch.where(pi[i][None] > 0, terms, torch.zeros_like(terms))  # 0 log 0 = 0
-        out[i] = (visits[i][None] * terms.sum(-1)).sum(-1)
+        per_cell = torch.where(visits[i][None] > 0, visits[i][None] * terms.sum(-1), 0.0)  # a cell x never visits: 0
+        out[i] = per_cell.sum(-1)
     return out
 
 
