@@ -193,7 +193,7 @@ class BayesInference(TypeInference):
         """
         self._check_chunk(state, x_cells, x_actions)
         N, n, T = x_cells.shape
-        log_lik = state["log_likelihood"]
+        log_lik = state[self.state_key]
         table = self.log_likelihood_table.to(log_lik.device)
         # counts of every (row, episode, cell, action): one bincount of flat indices, several times
         # faster than a scatter_add of float ones (int32 indices where they fit)
@@ -207,7 +207,7 @@ class BayesInference(TypeInference):
         running[:, 0] += log_lik
         for j in range(1, n):  # ... summed up in episode order: the log-likelihood after each episode
             running[:, j] += running[:, j - 1]
-        state["log_likelihood"] = running[:, -1].clone()
+        state[self.state_key] = running[:, -1].clone()
         state["counts"].zero_()
         posterior = torch.softmax(running, dim=-1) if (with_posterior or self.emit == "mean") else None
         grid = self.grid.to(log_lik.device)
@@ -220,7 +220,7 @@ class BayesInference(TypeInference):
     # --- outputs -------------------------------------------------------------
     def posterior(self, state: TensorDict) -> torch.Tensor:
         """Normalised posterior weights over the grid, (N, K): ``softmax(log_likelihood)`` (uniform prior)."""
-        return torch.softmax(state["log_likelihood"], dim=-1)
+        return torch.softmax(state[self.state_key], dim=-1)
 
     def estimate(self, state: TensorDict) -> torch.Tensor:
         return self._estimate(state, self.posterior(state) if self.emit == "mean" else None)
@@ -230,7 +230,7 @@ class BayesInference(TypeInference):
         return self._estimate(state, posterior), posterior
 
     def _estimate(self, state: TensorDict, posterior: torch.Tensor | None) -> torch.Tensor:
-        grid = self.grid.to(state["log_likelihood"].device)
+        grid = self.grid.to(state[self.state_key].device)
         if self.emit == "mean":
             return posterior @ grid
-        return grid[first_argmin(-state["log_likelihood"], MAP_TIE_TOL)]  # ties: the lowest grid index
+        return grid[first_argmin(-state[self.state_key], MAP_TIE_TOL)]  # ties: the lowest grid index
