@@ -8,15 +8,10 @@ goes through rp_torchrl.game.tables' cache (``--cache-dir``; ``--no-cache`` to r
 from __future__ import annotations
 
 import argparse
-import json
-import logging
 from pathlib import Path
 
-import torch
-
-from ..files import atomic_write_bytes
 from ..game import GameSpec
-from ..files import default_cache_dir
+from .command import start, write_json
 from .summary import compute, finite
 
 
@@ -41,16 +36,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    torch.set_num_threads(args.threads)
-    cache_dir = None if args.no_cache else (args.cache_dir or default_cache_dir())
-    spec = GameSpec()
-    result = compute(spec, grid_step=args.grid_step, cache_dir=cache_dir, lemma_count=args.lemma_pairs,
+    cache_dir = start(threads=args.threads, cache_dir=args.cache_dir, no_cache=args.no_cache)
+    result = compute(GameSpec(), grid_step=args.grid_step, cache_dir=cache_dir, lemma_count=args.lemma_pairs,
                      search_count=args.search_count, seed=args.seed, beta_starts=args.beta_starts,
                      random_starts=args.random_starts, figures=args.figures)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(args.out, (json.dumps(finite(result), indent=1) + "\n").encode())
-    logging.getLogger(__name__).info("wrote %s", args.out)
+    write_json(args.out, finite(result))
     return result
 
 

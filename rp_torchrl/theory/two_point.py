@@ -45,7 +45,6 @@ populations of docs/partners.md (docs/theory.md, "What no agent can do").
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import time
 from pathlib import Path
@@ -53,12 +52,12 @@ from typing import NamedTuple, Sequence
 
 import torch
 
-from ..files import atomic_write_bytes, default_cache_dir
 from ..game import (GameSpec, best_response, episode_optimum, gathering_mdp, joint_reward, single_agent_kernel,
                     theta_grid)
 from ..game.partners import (EpsilonOptimalPartner, OffGridPartner, PartnerModel, SoftBellmanPartner,
                              partner_optimal_values)
 from ..game.tables import pair_returns
+from . import command
 
 log = logging.getLogger(__name__)
 
@@ -280,9 +279,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    torch.set_num_threads(args.threads)
-    cache_dir = None if args.no_cache else (args.cache_dir or default_cache_dir())
+    cache_dir = command.start(threads=args.threads, cache_dir=args.cache_dir, no_cache=args.no_cache)
     spec = GameSpec()
     grid = theta_grid(args.grid_step)
     # the populations' labels of docs/partners.md and benchmarks/partners.py
@@ -303,9 +300,7 @@ def main(argv: list[str] | None = None) -> dict:
         log.info("%s: %s (%.0f s)", label, ", ".join(f"episode {b.episode}: {b.bound:.1f}" for b in bounds), seconds)
         result["populations"].append({"population": label, "partner": repr(partner), "bounds": rows,
                                       "seconds": round(seconds, 1)})
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(args.out, (json.dumps(result, indent=1) + "\n").encode())
-    log.info("wrote %s", args.out)
+    command.write_json(args.out, result)
     return result
 
 
