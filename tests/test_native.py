@@ -1,6 +1,7 @@
 """The compiled loops (rp_torchrl.game.native: G's stencil loop, GatheringEnv's step) give the torch ops' bits,
-and nothing needs them."""
+the greedy tables the float64 network's argmax, and nothing needs them."""
 
+import copy
 import logging
 import os
 import shutil
@@ -176,3 +177,60 @@ def test_a_bad_action_is_refused_by_the_compiled_step_too():
     td["action"] = torch.tensor([0, 1, 5, 2])
     with pytest.raises(ValueError, match=r"action must be in 0\.\.4; got \[5\]"):
         env.step(td)
+
+
+# ---------------------------------------------------------------------- greedy tables (mlp.c)
+def _near_tie_network(seed: int, hidden=(64, 32, 16)):
+    """A network whose actions 1 and 3, the best two at most states, differ by about 1e-7 in value (their output
+    rows nearly equal): float32 cannot order them, so the table there must come from the float64 decision."""
+    from rp_torchrl.policies.dqn import make_q_network
+
+    torch.manual_seed(seed)
+    net = make_q_network(GameSpec(), hidden_sizes=hidden)
+    with torch.no_grad():
+        last = net[-1]
+        last.weight[3] = last.weight[1] + 1e-7 * torch.randn_like(last.weight[1])
+        last.bias[1] = last.bias[3] = 1.0  # the two the top pair at most states
+    return net
+
+
+def _float64_argmax(net, theta):
+    """The greedy table of a float64 copy of ``net`` (the float32 network stays as it is)."""
+    from rp_torchrl.policies.dqn import AdaptDQNPolicy
+
+    return AdaptDQNPolicy(copy.deepcopy(net).double(), GameSpec()).q_values(theta.double()).argmax(-1)
+
+
+@pytest.mark.parametrize("hidden", [(64, 32, 16), (20, 72)])
+def test_compiled_greedy_tables_are_the_float64_networks_argmax(monkeypatch, hidden):
+    """The compiled loop and the torch ops give the same table, and both are the float64 network's greedy action
+    at every state, the near-ties float32 cannot order included; widths that are not multiples of the loop's
+    vector (20, 72) and a 9-type batch (not a multiple of the threads' ranges) included."""
+    from rp_torchrl.policies.dqn import AdaptDQNPolicy
+
+    if native.library() is None:
+        pytest.skip("the compiled loop cannot be built here")
+    net = _near_tie_network(0, hidden)
+    theta = torch.rand(9, 2, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    policy = AdaptDQNPolicy(net, GameSpec())
+    fast, slow = _both(monkeypatch, lambda: policy.action_table(theta))
+    expected = _float64_argmax(net, theta)
+    assert torch.equal(fast, expected) and torch.equal(slow, expected)
+    # the float32 values alone order the near-ties differently at many states: the float64 step is what decides
+    float32 = policy.q_values(theta).argmax(-1)
+    assert (float32 != expected).sum() > 50
+    monkeypatch.delenv(native.ENV_SWITCH)
+    cells, type_part = policy._first_layer(theta)
+    linears = [m for m in net if isinstance(m, torch.nn.Linear)]
+    table, undecided = native.greedy_tables(cells, type_part, [(m.weight, m.bias) for m in linears[1:]], 0.1, 1e-5)
+    assert undecided.float().mean() > 0.05 and torch.equal(table[~undecided], expected[~undecided])
+
+
+def test_compiled_greedy_tables_decline_what_they_do_not_take(monkeypatch):
+    net = _near_tie_network(2)
+    layers = [(m.weight, m.bias) for m in net if isinstance(m, torch.nn.Linear)][1:]
+    cells, type_part = torch.zeros(625, 64), torch.zeros(3, 64)
+    assert native.greedy_tables(cells.double(), type_part.double(), [(w.double(), b.double()) for w, b in layers],
+                                0.1, 1e-5) is None
+    monkeypatch.setenv(native.ENV_SWITCH, "0")
+    assert native.greedy_tables(cells, type_part, layers, 0.1, 1e-5) is None

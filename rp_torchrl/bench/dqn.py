@@ -4,14 +4,16 @@ Figures:
 
 * seconds per training batch of Adam steps (the trainer's default ``updates_per_batch`` x
   ``minibatch_size``): the trainer's path (:class:`~rp_torchrl.training.RegressionStep`:
-  first layer from the cells, the backward pass written out, the fused Adam kernel; minibatches
-  gathered once per batch) against the update step the trainer had before
-  (:func:`reference_update_batch`: the network on the 52 one-hot inputs, autograd, single-tensor
-  Adam, two index ops per step), both on the same synthetic batch in the same run;
+  first layer from the cells, the backward pass written out (compiled, ``mlp.c``, where a C compiler
+  is found), the fused Adam kernel; minibatches gathered once per batch) against the update step the
+  trainer had before (:func:`reference_update_batch`: the network on the 52 one-hot inputs, autograd,
+  single-tensor Adam, two index ops per step), and against the same step as torch ops, all on the
+  same synthetic batch in the same run;
 * the full default training, extrapolated from a few measured batches of the real trainer
   (collection included), with the baseline's update time swapped in for the baseline;
 * :meth:`AdaptDQNPolicy.action_table` for 4410 types (what the exact evaluator asks per
-  episode), against the table the policy computed before (:func:`reference_action_table`).
+  episode), against the table the policy computed before (:func:`reference_action_table`) and
+  against the same table as torch ops.
 """
 
 from __future__ import annotations
@@ -21,8 +23,9 @@ import time
 import torch
 from torch import nn
 
+from ..game import native
 from ..game.spec import GameSpec, theta_grid
-from ..policies.dqn import AdaptDQNPolicy, make_q_network
+from ..policies.dqn import TIE_TOL, AdaptDQNPolicy, make_q_network
 from ..training import AdaptDQNTrainer, RegressionStep, make_adam
 from .core import BenchContext, Figure, timed
 
@@ -105,23 +108,31 @@ def _update_figures(ctx: BenchContext, spec: GameSpec) -> tuple[list[Figure], fl
     step = RegressionStep(net_new, make_adam(net_new.parameters(), 1e-3))
     updates = U if not ctx.quick else max(1, U // 4)  # quick: a quarter batch, scaled to a whole one
     repeat = 2 if ctx.quick else 4
-    # alternate the two paths so that a change in the machine's load hits both alike
-    ref_s, new_s = float("inf"), float("inf")
+    # alternate the three paths so that a change in the machine's load hits them alike
+    ref_s, new_s, ops_s = float("inf"), float("inf"), float("inf")
     for _ in range(repeat + 1):
         t, _ = timed(lambda: reference_update_batch(net_ref, opt_ref, inputs, targets, updates=updates,
                                                     minibatch_size=B))
         ref_s = min(ref_s, t)
         t, _ = timed(lambda: fast_update_batch(step, cells, theta, targets, updates=updates, minibatch_size=B))
         new_s = min(new_s, t)
+        with native.switched_off():  # the same step as torch ops (where no C compiler is found)
+            t, _ = timed(lambda: fast_update_batch(step, cells, theta, targets, updates=updates, minibatch_size=B))
+        ops_s = min(ops_s, t)
     scale = U / updates
-    ref_s, new_s = ref_s * scale, new_s * scale
+    ref_s, new_s, ops_s = ref_s * scale, new_s * scale, ops_s * scale
+    compiled = native.library() is not None and ctx.device.type == "cpu"
     note = (f"{U} Adam steps of {B} on one synthetic batch of {defaults.frames_per_batch} states, one thread; "
             f"best of {repeat + 1} calls of each, alternated"
             + (f"; --quick: {updates} steps timed, x{scale:g}" if scale != 1 else ""))
     return [Figure(section="dqn", name="training batch: Adam steps (paper mode)", value=new_s, unit="s",
                    baseline_name="network on one-hot inputs, autograd, Adam", baseline=ref_s, note=note,
                    extra={"updates_per_batch": U, "minibatch_size": B, "per_step_ms": 1e3 * new_s / U,
-                          "baseline_per_step_ms": 1e3 * ref_s / U})], new_s, ref_s
+                          "baseline_per_step_ms": 1e3 * ref_s / U, "compiled_step": compiled}),
+            Figure(section="dqn", name="training batch: compiled step against its torch ops", value=new_s, unit="s",
+                   baseline_name="the same step as torch ops", baseline=ops_s,
+                   note=note + ("" if compiled else "; the compiled step is not available here: both are torch ops"),
+                   extra={"compiled_step": compiled})], new_s, ref_s
 
 
 def _training_figure(ctx: BenchContext, spec: GameSpec, new_update_s: float, ref_update_s: float) -> Figure:
@@ -146,7 +157,7 @@ def _training_figure(ctx: BenchContext, spec: GameSpec, new_update_s: float, ref
                   extra={"measured_batches": measured - 1, "seconds_per_batch": per_batch, "setup_s": setup})
 
 
-def _table_figure(ctx: BenchContext, spec: GameSpec) -> Figure:
+def _table_figure(ctx: BenchContext, spec: GameSpec) -> list[Figure]:
     torch.manual_seed(0)
     policy = AdaptDQNPolicy(make_q_network(spec, device=ctx.device).eval(), spec)
     g = torch.Generator().manual_seed(0)
@@ -156,13 +167,28 @@ def _table_figure(ctx: BenchContext, spec: GameSpec) -> Figure:
     repeat = 2 if ctx.quick else 3
     new_s, table = timed(lambda: policy.action_table(thetas), repeat=repeat, warmup=1)
     ref_s, ref = timed(lambda: reference_action_table(policy, thetas), repeat=repeat, warmup=1)
+    with native.switched_off():
+        ops_s, ops = timed(lambda: policy.action_table(thetas), repeat=repeat, warmup=1)
+    # the baseline's float32 argmax may differ where its top two values are within round-off; the table is
+    # the float64 network's greedy action there (AdaptDQNPolicy.action_table)
+    differ = table.cpu() != ref.cpu()
+    top2 = policy.q_values(thetas).cpu().topk(2, -1).values
+    near_tie = (top2[..., 0] - top2[..., 1]) <= TIE_TOL * (1 + top2[..., 0].abs())
     n = len(thetas)
     name = "AdaptDQNPolicy.action_table, 4410 types" + (" (--quick: 441 timed)" if ctx.quick else "")
-    return Figure(section="dqn", name=name, value=n / new_s, unit="tables/s",
-                  baseline_name="first-layer table, argmax of the values", baseline=n / ref_s, higher_is_better=True,
-                  note=f"{n} distinct types x {spec.num_states} states per call, best of {repeat}; "
-                       f"same tables as the baseline: {bool(torch.equal(table.cpu(), ref.cpu()))}",
-                  extra={"seconds_per_call": new_s, "baseline_seconds_per_call": ref_s})
+    note = (f"{n} distinct types x {spec.num_states} states per call, best of {repeat}; the baseline's table differs "
+            f"at {int(differ.sum())} of {differ.numel()} states, {int((differ & near_tie).sum())} of them float32 "
+            f"near-ties (decided in float64)")
+    return [Figure(section="dqn", name=name, value=n / new_s, unit="tables/s",
+                   baseline_name="first-layer table, argmax of the float32 values", baseline=n / ref_s,
+                   higher_is_better=True, note=note,
+                   extra={"seconds_per_call": new_s, "baseline_seconds_per_call": ref_s,
+                          "states_differing": int(differ.sum()), "of_them_near_ties": int((differ & near_tie).sum())}),
+            Figure(section="dqn", name="action_table, compiled against its torch ops", value=n / new_s,
+                   unit="tables/s", baseline_name="the same table as torch ops", baseline=n / ops_s,
+                   higher_is_better=True,
+                   note=f"{n} types, best of {repeat}; the same tables: {bool(torch.equal(table.cpu(), ops.cpu()))}",
+                   extra={"seconds_per_call": new_s, "baseline_seconds_per_call": ops_s})]
 
 
 def figures(ctx: BenchContext) -> list[Figure]:
@@ -173,7 +199,7 @@ def figures(ctx: BenchContext) -> list[Figure]:
         torch.set_num_threads(1)
     try:
         update_figures, new_update_s, ref_update_s = _update_figures(ctx, spec)
-        out = [*update_figures, _training_figure(ctx, spec, new_update_s, ref_update_s), _table_figure(ctx, spec)]
+        out = [*update_figures, _training_figure(ctx, spec, new_update_s, ref_update_s), *_table_figure(ctx, spec)]
     finally:
         torch.set_num_threads(previous)
     for f in out:

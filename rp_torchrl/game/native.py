@@ -43,7 +43,7 @@ from .spec import NUM_ACTIONS
 
 log = logging.getLogger("rp_torchrl")
 
-SOURCES = (Path(__file__).with_name("stencil.c"), Path(__file__).with_name("moves.c"))
+SOURCES = tuple(Path(__file__).with_name(name) for name in ("stencil.c", "moves.c", "mlp.c"))
 # -march=native: the host's vector width (hence the CPU in the library's key); no -ffast-math, and
 # -ffp-contract=off so that the only fused multiply-adds are the explicit fma() calls
 FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-ffp-contract=off", "-std=c99", "-shared", "-fPIC")
@@ -75,7 +75,8 @@ def switched_off() -> Iterator[None]:
 
 @functools.lru_cache(maxsize=1)
 def library() -> ctypes.CDLL | None:
-    """The compiled ``stencil.c`` and ``moves.c``, built if needed; None (one warning) where they cannot be."""
+    """The compiled ``stencil.c``, ``moves.c`` and ``mlp.c``, built if needed; None (one warning) where they
+    cannot be."""
     try:
         return _load()
     except (OSError, subprocess.SubprocessError, RuntimeError) as error:
@@ -146,6 +147,13 @@ def _load() -> ctypes.CDLL:
     lib.gathering_step.argtypes = [ctypes.c_int64] * 3 + [ctypes.c_void_p] * 2 + [ctypes.c_int64] + \
         [ctypes.c_void_p] * 3 + [ctypes.c_int64] + [ctypes.c_void_p] * 17 + \
         [ctypes.c_int64] + [ctypes.c_void_p] * 5
+    lib.mlp_max_width.restype = ctypes.c_int
+    lib.greedy_tables.restype = ctypes.c_int
+    lib.greedy_tables.argtypes = [ctypes.c_int64] * 3 + [ctypes.c_int, ctypes.c_void_p, ctypes.c_int] + \
+        [ctypes.c_void_p] * 4 + [ctypes.c_float] * 2 + [ctypes.c_void_p] * 2
+    lib.regression_gradients.restype = ctypes.c_int
+    lib.regression_gradients.argtypes = [ctypes.c_int64, ctypes.c_int, ctypes.c_void_p, ctypes.c_int64] + \
+        [ctypes.c_void_p] * 7 + [ctypes.c_float] + [ctypes.c_void_p] * 5
     return lib
 
 
@@ -267,3 +275,118 @@ def gathering_step(u: torch.Tensor, action: torch.Tensor, y_moves, x_moves, rewa
         raise IndexError(f"action {int(action[status - 1])} is outside 0..{NUM_ACTIONS - 1}")
     x, y, s_new, x_offset_new, y_offset_new, x_action = new
     return Moved(x, y, s_new, x_offset_new, y_offset_new, x_action, reward, observation, *flags)
+
+
+def _padded(t: torch.Tensor, rows: int, cols: int) -> torch.Tensor:
+    """``t`` (r, c) float32 in the top-left corner of a zero (rows, cols) float32 tensor, contiguous."""
+    out = torch.zeros(rows, cols, dtype=torch.float32)
+    out[:t.shape[0], :t.shape[1]] = t
+    return out
+
+
+def greedy_tables(cells: torch.Tensor, type_part: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor]],
+                  negative_slope: float, tol: float) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The greedy action of a LeakyReLU network at every (type, state) pair (``mlp.c``): table (N, S)
+    int64, the first action of the largest value, and undecided (N, S) bool where the top two float32 values
+    are within ``tol * (1 + |top|)`` of each other (or not finite), for the caller to decide in float64.
+
+    ``cells`` (S, H) and ``type_part`` (N, H) float32: the two parts of the first layer's pre-activation
+    (their sum, then LeakyReLU); ``layers``: the (weight (out, in), bias (out,)) of the Linear layers after
+    the first, float32, LeakyReLU between them, the last one's outputs the action values. Types in ranges on
+    torch's thread count. None where the compiled loop is not available or the tensors are not float32 CPU
+    tensors (the caller then runs its torch ops).
+    """
+    tensors = [cells, type_part, *(t for layer in layers for t in layer)]
+    if not enabled() or any(t.device.type != "cpu" or t.dtype != torch.float32 for t in tensors):
+        return None
+    lib = library()
+    if lib is None:
+        return None
+    pad = lambda width: -(-width // 8) * 8  # noqa: E731  (mlp.c's vector width)
+    widths = [cells.shape[1]] + [w.shape[0] for w, _ in layers]
+    dims = [pad(w) for w in widths]
+    if max(dims) > lib.mlp_max_width():
+        return None
+    S, N = cells.shape[0], type_part.shape[0]
+    cells_p, type_p = _padded(cells, S, dims[0]), _padded(type_part, N, dims[0])
+    weights = [_padded(w.t(), dims[i], dims[i + 1]) for i, (w, _) in enumerate(layers)]  # (in, out), transposed
+    biases = [_padded(b[None], 1, dims[i + 1]) for i, (_, b) in enumerate(layers)]
+    dims_t = torch.tensor(dims, dtype=torch.int64)
+    weight_ptrs = (ctypes.c_void_p * len(layers))(*(w.data_ptr() for w in weights))
+    bias_ptrs = (ctypes.c_void_p * len(layers))(*(b.data_ptr() for b in biases))
+    table = torch.empty(N, S, dtype=torch.int64)
+    undecided = torch.empty(N, S, dtype=torch.uint8)
+    threads = max(1, min(torch.get_num_threads(), N))
+    bounds = [N * i // threads for i in range(threads + 1)]
+
+    def run(i: int) -> int:
+        return lib.greedy_tables(bounds[i], bounds[i + 1], S, len(layers), dims_t.data_ptr(), widths[-1],
+                                 cells_p.data_ptr(), type_p.data_ptr(), weight_ptrs, bias_ptrs,
+                                 negative_slope, tol, table.data_ptr(), undecided.data_ptr())
+
+    if threads == 1:
+        status = [run(0)]
+    else:
+        with ThreadPoolExecutor(threads) as pool:
+            status = list(pool.map(run, range(threads)))
+    if any(status):
+        return None
+    return table, undecided.bool()
+
+
+class RegressionKernel:
+    """The loss ``mean((Q - target)^2)`` of a minibatch and its gradient in every parameter (``mlp.c``), for a
+    network of Linear layers ``linears`` with LeakyReLU(``negative_slope``) between them, the first one on
+    one-hot(x), one-hot(y) and theta. Made by :func:`regression_kernel`.
+
+    Bound to the parameters' storage (an optimizer that updates them in place, as Adam does, keeps it valid)
+    and to gradient buffers that every call overwrites: the per-call cost is the C call alone.
+    """
+
+    def __init__(self, lib: ctypes.CDLL, linears: list, negative_slope: float):
+        self._lib, self.negative_slope = lib, float(negative_slope)
+        self.params = [t for m in linears for t in (m.weight, m.bias)]
+        self.grads = [torch.empty_like(t) for t in self.params]
+        self._pointers = [t.data_ptr() for t in self.params]
+        L = len(linears) - 1
+        self._sizes = torch.tensor([m.out_features for m in linears], dtype=torch.int64)
+        array = lambda ts: (ctypes.c_void_p * L)(*(t.data_ptr() for t in ts))  # noqa: E731
+        self._args = (L, self._sizes.data_ptr(), linears[0].in_features)
+        self._weights, self._biases = array(self.params[2::2]), array(self.params[3::2])
+        self._grad_weights, self._grad_biases = array(self.grads[2::2]), array(self.grads[3::2])
+        self._loss = ctypes.c_double()
+
+    def bound(self) -> bool:
+        """Whether the parameters still live where the kernel was bound (``module.to()`` replaces them)."""
+        return [t.data_ptr() for t in self.params] == self._pointers
+
+    def __call__(self, cells: torch.Tensor, theta: torch.Tensor,
+                 target: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """(loss, [W_1, b_1, W_2, b_2, ...] gradients) of the minibatch: ``cells`` (B, 2) int64, the first
+        layer's one-hot columns x and C + y; ``theta`` (B, 2) and ``target`` (B, A) float32 CPU tensors. The
+        gradients are this kernel's buffers, overwritten by the next call."""
+        if not self.bound():
+            raise RuntimeError("the network's parameters were replaced; make a new RegressionKernel")
+        cells, theta, target = cells.contiguous(), theta.contiguous(), target.contiguous()
+        g = self.grads
+        status = self._lib.regression_gradients(
+            len(cells), *self._args, cells.data_ptr(), theta.data_ptr(), target.data_ptr(), self._pointers[0],
+            self._pointers[1], self._weights, self._biases, self.negative_slope, g[0].data_ptr(), g[1].data_ptr(),
+            self._grad_weights, self._grad_biases, ctypes.byref(self._loss))
+        if status:
+            raise MemoryError("the compiled regression step could not allocate its scratch buffer")
+        return torch.tensor(self._loss.value, dtype=torch.float32), g
+
+
+def regression_kernel(linears: list, negative_slope: float) -> RegressionKernel | None:
+    """A :class:`RegressionKernel` for the network's Linear layers, or None where the compiled loop is not
+    available or the parameters are not contiguous float32 CPU tensors within ``mlp.c``'s widths (the caller
+    then runs its torch ops)."""
+    params = [t for m in linears for t in (m.weight, m.bias)]
+    if not enabled() or any(t.device.type != "cpu" or t.dtype != torch.float32 or not t.is_contiguous()
+                            for t in params):
+        return None
+    lib = library()
+    if lib is None or len(linears) > 17 or max(m.out_features for m in linears) > lib.mlp_max_width():
+        return None
+    return RegressionKernel(lib, linears, negative_slope)

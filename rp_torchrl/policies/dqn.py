@@ -29,6 +29,7 @@ from torch import nn
 from torchrl.data import Categorical
 from torchrl.modules import MLP, EGreedyModule, QValueActor, QValueModule
 
+from ..game import native
 from ..game.spec import NUM_ACTIONS, GameSpec
 from .base import TypeConditionedPolicy
 
@@ -36,6 +37,9 @@ HIDDEN_SIZES: tuple[int, ...] = (64, 32, 16)  # docs/game.md
 NEGATIVE_SLOPE = 0.1  # docs/game.md: LeakyReLU(0.1)
 CHECKPOINT_FORMAT = "rp_torchrl.adapt_dqn/1"
 TABLE_ROWS = 4096  # (type, state) rows per block of action_table: the block's activations fit a core's L2 cache
+# action_table: states whose top two values in the network's dtype are within TIE_TOL * (1 + |top|) are decided
+# in float64 (float32 round-off is below 1e-6 for the trained network: 10x and more inside this)
+TIE_TOL = 1e-5
 
 
 def observation_size(spec: GameSpec) -> int:
@@ -214,6 +218,16 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
         self._value_blocks(theta, lambda lo, values: out[lo:lo + len(values)].copy_(values))
         return out
 
+    def _first_layer(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The two parts of the first layer's pre-activation: ``cells`` (S, H), ``W[:, x] + W[:, C + y] + b``
+        at ``s = x * C + y``, and ``type_part`` (N, H), ``W[:, 2C:] @ theta``, in the network's dtype."""
+        C, S = self.spec.num_cells, self.spec.num_states
+        first = self.q_network[0]
+        W, b = first.weight, first.bias  # (H, 52), (H,)
+        theta = theta.reshape(-1, 2).to(device=W.device, dtype=W.dtype)
+        cells = (W[:, :C].T[:, None, :] + W[:, C:2 * C].T[None, :, :] + b).reshape(S, -1)
+        return cells, theta @ W[:, 2 * C:].T
+
     def _value_blocks(self, theta: torch.Tensor, consume) -> None:
         """Run the network on every (type, state) pair, ``table_chunk`` types at a time, and hand each
         block's values, (k, S, 5), to ``consume(first_type_index, values)``.
@@ -223,20 +237,14 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
         allocated once; with large blocks the same arithmetic ran several times slower, bound by
         memory. The values handed on are overwritten by the next block.
         """
-        C, S = self.spec.num_cells, self.spec.num_states
+        S = self.spec.num_states
         layers = list(self.q_network.children())
-        first = layers[0]
-        W, b = first.weight, first.bias  # (H, 52), (H,)
-        theta = theta.reshape(-1, 2).to(device=W.device, dtype=W.dtype)
-        # cells[x * C + y] = W[:, x] + W[:, C + y] + b
-        cells = (W[:, :C].T[:, None, :] + W[:, C:2 * C].T[None, :, :] + b).reshape(S, -1)
-        type_part = theta @ W[:, 2 * C:].T  # (N, H)
-        n = max(1, min(self.table_chunk, len(theta)))
-        first_out = torch.empty(n, S, W.shape[0], device=W.device, dtype=W.dtype)
-        buffers = [torch.empty(n * S, m.out_features, device=W.device, dtype=W.dtype)
-                   for m in layers[1:] if isinstance(m, nn.Linear)]
-        for lo in range(0, len(theta), n):
-            k = min(n, len(theta) - lo)
+        cells, type_part = self._first_layer(theta)
+        n = max(1, min(self.table_chunk, len(type_part)))
+        first_out = cells.new_empty(n, S, cells.shape[1])
+        buffers = [cells.new_empty(n * S, m.out_features) for m in layers[1:] if isinstance(m, nn.Linear)]
+        for lo in range(0, len(type_part), n):
+            k = min(n, len(type_part) - lo)
             h = torch.add(cells[None], type_part[lo:lo + k, None, :], out=first_out[:k]).view(k * S, -1)
             linear = 0
             for layer in layers[1:]:
@@ -249,16 +257,63 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
 
     @torch.no_grad()
     def action_table(self, theta: torch.Tensor) -> torch.Tensor:
-        """Greedy action at every joint state for each type, (N, S) int64 (lowest index among exact ties).
+        """Greedy action at every joint state for each type, (N, S) int64: the first action of the largest
+        value of the network evaluated in float64.
 
-        Repeated types are computed once (an evaluator's estimates often coincide); the argmax of
-        each block's values goes straight into the table.
+        The values are computed in the network's dtype first (float32: the compiled loop of
+        :func:`rp_torchrl.game.native.greedy_tables` on the CPU, else torch's GEMMs in blocks); the states
+        whose top two values there are within ``TIE_TOL * (1 + |top|)`` of each other (about 1% for a
+        trained network) are evaluated again in float64. Float32 round-off (below 1e-6 for the trained
+        network) cannot decide the others, so the table does not depend on the BLAS, the CPU, the blocks
+        or the compiled loop. Repeated types are computed once (an evaluator's estimates often coincide).
         """
         theta = theta.reshape(-1, 2)
         unique, inverse = torch.unique(theta, dim=0, return_inverse=True)
-        table = torch.empty(len(unique), self.spec.num_states, dtype=torch.long, device=self.device)
-        self._value_blocks(unique, lambda lo, values: torch.argmax(values, -1, out=table[lo:lo + len(values)]))
+        table, undecided = self._table_in_network_dtype(unique)
+        n, s = undecided.nonzero(as_tuple=True)
+        if len(n):
+            table[n, s] = self._float64_values(unique[n], s).argmax(-1)
         return table[inverse.to(table.device)]
+
+    def _table_in_network_dtype(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(table, undecided), both (N, S): the first action of the largest value in the network's dtype, and
+        where the top two values are within ``TIE_TOL * (1 + |top|)`` of each other (or not finite)."""
+        cells, type_part = self._first_layer(theta)
+        children = list(self.q_network.children())
+        linears, activations = children[0::2], children[1::2]
+        slopes = {m.negative_slope for m in activations if isinstance(m, nn.LeakyReLU)}
+        if (len(children) % 2 and all(isinstance(m, nn.Linear) for m in linears)
+                and all(isinstance(m, nn.LeakyReLU) for m in activations) and len(slopes) == 1):
+            compiled = native.greedy_tables(cells, type_part, [(m.weight, m.bias) for m in linears[1:]],
+                                            slopes.pop(), TIE_TOL)
+            if compiled is not None:
+                return compiled
+        N, S = len(type_part), self.spec.num_states
+        table = torch.empty(N, S, dtype=torch.long, device=cells.device)
+        undecided = torch.empty(N, S, dtype=torch.bool, device=cells.device)
+
+        def consume(lo: int, values: torch.Tensor) -> None:
+            top2 = values.topk(2, -1).values  # (k, S, 2)
+            torch.argmax(values, -1, out=table[lo:lo + len(values)])
+            clear = (top2[..., 0] - top2[..., 1]) > TIE_TOL * (1 + top2[..., 0].abs())  # False where NaN
+            undecided[lo:lo + len(values)] = ~clear
+
+        self._value_blocks(theta, consume)
+        return table, undecided
+
+    def _float64_values(self, theta: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """The network's values in float64 at (type, state) pairs: theta (P, 2), state (P,); (P, 5)."""
+        C = self.spec.num_cells
+        layers = list(self.q_network.children())
+        W, b = layers[0].weight.double(), layers[0].bias.double()
+        x, y = state // C, state % C
+        h = W[:, x].T + W[:, C + y].T + b + theta.to(W) @ W[:, 2 * C:].T  # (P, H)
+        for layer in layers[1:]:
+            if isinstance(layer, nn.LeakyReLU):
+                h = nn.functional.leaky_relu(h, layer.negative_slope)
+            else:
+                h = torch.addmm(layer.bias.double(), h, layer.weight.double().T)
+        return h
 
     def actions(self, state: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
         C = self.spec.num_cells

@@ -40,6 +40,7 @@ from torchrl.objectives import DQNLoss, SoftUpdate
 from ..envs import GatheringEnv, GridTheta, ThetaTransform
 from ..files import atomic_write, default_cache_dir
 from ..stop import Interrupted
+from ..game import native
 from ..game.spec import GameSpec, grid_points_per_side, theta_grid
 from ..game.tables import best_responses
 from ..inference.base import OracleInference
@@ -190,6 +191,16 @@ class RegressionStep:
         if [id(p) for p in optimizer.param_groups[0]["params"]] != [id(p) for p in self.params]:
             raise ValueError("the optimizer must hold the network's parameters in q_network.parameters() order")
         self.adam = FusedAdamStep(optimizer)
+        self._kernel: native.RegressionKernel | None = None
+
+    def _compiled(self) -> native.RegressionKernel | None:
+        """The compiled step of :func:`rp_torchrl.game.native.regression_kernel`, bound to the parameters
+        where they are now; None where it does not run (then the torch ops below)."""
+        if not native.enabled():
+            return None
+        if self._kernel is None or not self._kernel.bound():
+            self._kernel = native.regression_kernel(self.linears, self.negative_slope)
+        return self._kernel
 
     @torch.no_grad()
     def gradients(self, cells: torch.Tensor, theta: torch.Tensor,
@@ -199,6 +210,16 @@ class RegressionStep:
         ``cells``: (B, 2) int64, ``x`` and ``C + y`` (the one-hot columns of the first layer);
         ``theta``: (B, 2) and ``target``: (B, 5) in the network's dtype.
         """
+        kernel = self._compiled()
+        if kernel is not None:
+            loss, grads = kernel(cells, theta, target)
+            return loss, [g.clone() for g in grads]
+        return self._torch_gradients(cells, theta, target)
+
+    @torch.no_grad()
+    def _torch_gradients(self, cells: torch.Tensor, theta: torch.Tensor,
+                         target: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """:meth:`gradients` as torch ops (on any device and dtype)."""
         slope = self.negative_slope
         first = self.linears[0]
         W1 = first.weight  # (H, 2C + 2)
@@ -227,7 +248,9 @@ class RegressionStep:
 
     def __call__(self, cells: torch.Tensor, theta: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """One Adam step on the minibatch; returns the loss before the step (0-dim)."""
-        loss, grads = self.gradients(cells, theta, target)
+        kernel = self._compiled()
+        loss, grads = kernel(cells, theta, target) if kernel is not None else self._torch_gradients(cells, theta,
+                                                                                                   target)
         self.adam(grads)
         return loss
 
