@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import signal
 
 import pytest
@@ -11,7 +12,7 @@ from torch import nn
 from torchrl.envs import TransformedEnv
 
 from rp_torchrl.envs import GatheringEnv, GridTheta, ThetaTransform, UniformTheta
-from rp_torchrl.game import GameSpec, theta_grid
+from rp_torchrl.game import GameSpec, native, theta_grid
 from rp_torchrl.inference import OracleInference
 from rp_torchrl.policies import AdaptDQNPolicy, make_q_network
 from rp_torchrl.policies.dqn import q_values_from_cells
@@ -99,12 +100,14 @@ def test_action_table_blocks_and_repeated_types_change_nothing():
     assert default.table_chunk == 4096 // SPEC.num_states
     q = default.q_values(theta)
     table = default.action_table(theta)
-    assert torch.equal(table, q.argmax(-1)) and torch.equal(table[13:], table[:4])
+    float64 = AdaptDQNPolicy(copy.deepcopy(net).double(), SPEC).q_values(theta).argmax(-1)  # what the table is
+    assert torch.equal(table, float64) and torch.equal(table[13:], table[:4])
     for chunk in (1, 5, 64):
         other = AdaptDQNPolicy(net, SPEC, table_chunk=chunk)
         torch.testing.assert_close(other.q_values(theta), q, rtol=1e-6, atol=1e-6)
-        values = other.q_values(theta)
-        assert torch.equal(other.action_table(theta), values.argmax(-1))
+        assert torch.equal(other.action_table(theta), float64)
+        with native.switched_off():  # the torch ops' blocks
+            assert torch.equal(other.action_table(theta), float64)
 
 
 def test_forward_reads_observation_aug_or_builds_it_from_the_cells():
@@ -173,11 +176,20 @@ def regression_minibatch(B=257, seed=0):
     return torch.stack([x, C + y], -1), theta, target, obs
 
 
-def test_regression_step_gradients_equal_autograd_on_the_one_hot_inputs():
+@pytest.mark.parametrize("path", ["compiled", "torch ops"])
+@pytest.mark.parametrize("hidden", [(64, 32, 16), (20, 72)])
+def test_regression_step_gradients_equal_autograd_on_the_one_hot_inputs(monkeypatch, path, hidden):
+    """Both paths of the step (mlp.c where it builds, the torch ops), the paper's widths and two that are not
+    multiples of the compiled loop's vector."""
+    if path == "torch ops":
+        monkeypatch.setenv(native.ENV_SWITCH, "0")
+    elif native.library() is None:
+        pytest.skip("the compiled step cannot be built here")
     torch.manual_seed(2)
-    net = make_q_network(SPEC)
+    net = make_q_network(SPEC, hidden_sizes=hidden)
     cells, theta, target, obs = regression_minibatch()
     step = RegressionStep(net, make_adam(net.parameters(), 1e-3))
+    assert (step._compiled() is not None) == (path == "compiled")
     loss, grads = step.gradients(cells, theta, target)
     expected_loss = (net(obs) - target).pow(2).mean()
     expected = torch.autograd.grad(expected_loss, list(net.parameters()))
@@ -187,8 +199,11 @@ def test_regression_step_gradients_equal_autograd_on_the_one_hot_inputs():
         torch.testing.assert_close(g, e, rtol=1e-4, atol=1e-7)
 
 
-def test_regression_step_is_adam_on_the_autograd_loss():
+@pytest.mark.parametrize("path", ["compiled", "torch ops"])
+def test_regression_step_is_adam_on_the_autograd_loss(monkeypatch, path):
     """Five steps of RegressionStep move the network as five steps of Adam on autograd's gradients."""
+    if path == "torch ops":
+        monkeypatch.setenv(native.ENV_SWITCH, "0")
     torch.manual_seed(4)
     net = make_q_network(SPEC)
     ref = make_q_network(SPEC)
