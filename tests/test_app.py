@@ -341,6 +341,26 @@ def test_the_inference_pass_is_shared_through_the_cache(tmp_path):
     assert len(list(tmp_path.glob("inference_pass-*.pt"))) == 2
 
 
+def test_a_posterior_policys_pass_is_kept_for_the_point_estimate_policies(tmp_path):
+    """adaptpool_risk runs the Bayes pass inside its scoring (it reads the posterior); it leaves the pass's
+    estimates in the cache, and a pool on the same protocol then reads them instead of running the pass
+    again, with the results of a run that computes its own."""
+    from rp_torchrl.inference import BayesInference
+    from rp_torchrl.policies import RiskPoolPolicy
+
+    spec = GameSpec()
+    cfg = EvalConfig(type_step=1.0, runs=3, episodes=4)
+    pool = PoolPolicy.from_grid(1.0, spec)
+    live = run_protocol(pool, BayesInference(spec, grid_step=0.5), spec, cfg, seed=1)
+    risk = RiskPoolPolicy.from_grids(grid_step=0.5, eps=0.1, spec=spec, cache_dir=tmp_path)
+    run_protocol(risk, BayesInference(spec, grid_step=0.5), spec, cfg, seed=1, cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("inference_pass-*.pt"))) == 1
+    stamp = next(tmp_path.glob("inference_pass-*.pt")).stat().st_mtime_ns
+    reused = run_protocol(pool, BayesInference(spec, grid_step=0.5), spec, cfg, seed=1, cache_dir=tmp_path)
+    assert next(tmp_path.glob("inference_pass-*.pt")).stat().st_mtime_ns == stamp  # read, not computed again
+    assert torch.equal(reused.thetas, live.thetas) and torch.equal(reused.totals, live.totals)
+
+
 def test_adaptdqn_trains_saves_a_checkpoint_and_evaluates_it_again(tmp_path):
     """A tiny AdaptDQN run leaves checkpoint.pt and training curves; evaluating that checkpoint
     (no training) reproduces the run's test phase exactly."""

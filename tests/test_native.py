@@ -234,3 +234,19 @@ def test_compiled_greedy_tables_decline_what_they_do_not_take(monkeypatch):
                                 0.1, 1e-5) is None
     monkeypatch.setenv(native.ENV_SWITCH, "0")
     assert native.greedy_tables(cells, type_part, layers, 0.1, 1e-5) is None
+
+
+def test_the_compiled_regression_step_refuses_a_cell_outside_the_one_hot_columns():
+    """A bad index is an IndexError, as in the torch ops' gather, not a read outside the weights."""
+    from rp_torchrl.policies.dqn import make_q_network
+
+    if native.library() is None:
+        pytest.skip("the compiled step cannot be built here")
+    net = make_q_network(GameSpec())
+    kernel = native.regression_kernel([m for m in net if isinstance(m, torch.nn.Linear)], 0.1)
+    theta, target = torch.zeros(2, 2), torch.zeros(2, 5)
+    loss, _ = kernel(torch.tensor([[0, 25], [24, 49]]), theta, target)  # the first and last columns
+    assert torch.isfinite(loss)
+    for bad in ([[0, 50], [1, 26]], [[-1, 25], [1, 26]]):
+        with pytest.raises(IndexError, match="one-hot columns"):
+            kernel(torch.tensor(bad), theta, target)

@@ -24,9 +24,10 @@ REPO = Path(__file__).resolve().parents[2]
 
 # The README's sweep: (part, its folder under the sweep's output, train.py overrides). The machine's two
 # cores: the eight runs without training share them as two joblib jobs of one torch thread each, the
-# longest first (the two that compute the inference passes, so the others find them cached, then
-# adaptpool_minimax, which like adaptpool_risk runs the posterior through its own test phase), then
-# AdaptDQN trains and runs its test phase on two threads, and the Bayes part evaluates its network.
+# longest first (adaptpool_1 computes MCE-IRL's inference pass, which the later runs find cached;
+# adaptpool_risk and adaptpool_minimax run the Bayes posterior through their own test phases and leave
+# its pass in the cache too), then AdaptDQN trains and runs its test phase on two threads, and the Bayes
+# part evaluates its network on the Bayes pass the posterior-aware pools left.
 SWEEP: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("pools, baselines, oracle, posterior-aware pools (2 joblib jobs)", "main",
      ("-m", "launcher=joblib",

@@ -249,9 +249,9 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
     ``progress_bar(total, desc)`` makes a bar with ``update()`` (e.g. RunContext.progress_bar).
     ``sample_rows`` bounds how many x episodes the exact mode samples at once (memory: their
     uniforms, ``sample_rows * horizon * 8`` bytes, and the episodes, a quarter of that). In the exact
-    mode the inference pass does not depend on the policy: for a policy that reads only theta_t it is
-    computed once per (inference module, protocol, seed) and kept in ``cache_dir``, so the runs of a
-    sweep share it. ``cfg.shard`` runs a slice of the test types (:func:`shard_type_index`). ``partner``: what
+    mode the inference pass does not depend on the policy: it is computed once per (inference module,
+    protocol, seed) and kept in ``cache_dir``, so the runs of a sweep share it (a policy that reads the
+    posterior runs the pass with its scoring, and leaves its estimates there for the others). ``cfg.shard`` runs a slice of the test types (:func:`shard_type_index`). ``partner``: what
     x really is (a :class:`~rp_torchrl.game.partners.PartnerModel`, docs/partners.md; None: docs/game.md's x,
     the model the inference assumes); the regret is measured against the best response to x's true table.
 
@@ -367,6 +367,10 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
 
             _inference_pass(inference, spec, **pass_args, on_episode=on_episode, with_posterior=reads_posterior,
                             on_boundary=checkpointed("scoring"), resume=resumed)
+            if cache_dir is not None:
+                # the pass is the policy's as much as any other's: a run on the same protocol whose policy
+                # reads only theta_t (AdaptDQN after adaptpool_risk, say) finds its estimates in the cache
+                cached("inference_pass", key, lambda: thetas.cpu(), cache_dir=cache_dir)
             if state is not None:
                 state.remove()
         else:

@@ -219,12 +219,14 @@ static void pack(const float *src, int r, int c, float *dst, int R, int C, int t
  * actions); inputs = 2C + 2. cols (B, 2): x and C + y, the one-hot columns; theta (B, 2); target (B, sizes[L]).
  * w1 (sizes[0], inputs) and b1; w[l] (sizes[l + 1], sizes[l]) and b[l] for the L layers after the first, as
  * torch holds them. Out: g_w1, g_b1, g_w[l], g_b[l] in the same shapes, and *loss. Returns 1 where a width
- * exceeds MAX_HIDDEN or memory runs out, else 0. */
+ * exceeds MAX_HIDDEN or memory runs out, 2 where a column index is outside 0..inputs - 3, else 0. */
 int regression_gradients(int64_t B, int L, const int64_t *sizes, int64_t inputs, const int64_t *cols,
                          const float *theta, const float *target, const float *w1, const float *b1,
                          const float *const *w, const float *const *b, float slope, float *g_w1, float *g_b1,
                          float *const *g_w, float *const *g_b, double *loss) {
     if (L < 1 || L > 16) return 1;
+    for (int64_t i = 0; i < 2 * B; i++)
+        if (cols[i] < 0 || cols[i] >= inputs - 2) return 2;  /* a cell outside the one-hot columns */
     int dims[17], offset[18];  /* padded widths; offsets of each layer's activations in H */
     offset[0] = 0;
     for (int l = 0; l <= L; l++) {

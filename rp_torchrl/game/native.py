@@ -1,4 +1,4 @@
-"""The project's two inner loops compiled from C, built on first use with the system's C compiler.
+"""The project's inner loops compiled from C, built on first use with the system's C compiler.
 
 * ``stencil.c``: G of (type, table) pairs. A pair's G is 500 steps of two 5-point stencils (~6k
   multiply-adds a step). As torch ops a step is ten calls that each stream the whole batch through
@@ -10,10 +10,16 @@
 * ``moves.c``: one step of :class:`~rp_torchrl.envs.GatheringEnv`, whose ~20 batched gathers and index
   operations cost more in torch's per-call overhead than in arithmetic at the batch sizes of the
   protocol; the same draws, so the same bits.
+* ``mlp.c``: AdaptDQN's network, whose layers (64 -> 32 -> 16 -> 5) are too narrow for the BLAS's
+  blocking: :func:`greedy_tables`, the greedy action at every (type, state) pair (the exact evaluator
+  asks for 4,410 x 625 an episode), float32 with the near-ties marked for the caller to decide in
+  float64, so the table is the float64 network's whatever the BLAS; and :class:`RegressionKernel`, the
+  loss and gradients of the paper's regression step (equal to autograd's to float32 round-off).
 
 Nothing depends on them: where no compiler is found, the build fails, the tensors are not of the
-dtype or device the C code takes, or ``RP_TORCHRL_NATIVE=0`` is set, :func:`backward_sums` and
-:func:`gathering_step` return None and the caller runs its torch ops (a warning says why once). The
+dtype or device the C code takes, or ``RP_TORCHRL_NATIVE=0`` is set, :func:`backward_sums`,
+:func:`gathering_step`, :func:`greedy_tables` and :func:`regression_kernel` return None and the caller
+runs its torch ops (a warning says why once). The
 library is built once per source, compiler and CPU into ``$RP_TORCHRL_CACHE/native`` (default
 ``~/.cache/rp_torchrl/native``), with the host's vector flags, or portable ones where the compiler
 refuses those (another architecture's).
@@ -373,6 +379,8 @@ class RegressionKernel:
             len(cells), *self._args, cells.data_ptr(), theta.data_ptr(), target.data_ptr(), self._pointers[0],
             self._pointers[1], self._weights, self._biases, self.negative_slope, g[0].data_ptr(), g[1].data_ptr(),
             self._grad_weights, self._grad_biases, ctypes.byref(self._loss))
+        if status == 2:
+            raise IndexError(f"a cell index is outside the first layer's {self._args[2] - 2} one-hot columns")
         if status:
             raise MemoryError("the compiled regression step could not allocate its scratch buffer")
         return torch.tensor(self._loss.value, dtype=torch.float32), g

@@ -218,12 +218,13 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
         self._value_blocks(theta, lambda lo, values: out[lo:lo + len(values)].copy_(values))
         return out
 
-    def _first_layer(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _first_layer(self, theta: torch.Tensor, dtype: torch.dtype | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The two parts of the first layer's pre-activation: ``cells`` (S, H), ``W[:, x] + W[:, C + y] + b``
-        at ``s = x * C + y``, and ``type_part`` (N, H), ``W[:, 2C:] @ theta``, in the network's dtype."""
+        at ``s = x * C + y``, and ``type_part`` (N, H), ``W[:, 2C:] @ theta``, in ``dtype`` (default: the
+        network's)."""
         C, S = self.spec.num_cells, self.spec.num_states
         first = self.q_network[0]
-        W, b = first.weight, first.bias  # (H, 52), (H,)
+        W, b = first.weight.to(dtype), first.bias.to(dtype)  # (H, 52), (H,)
         theta = theta.reshape(-1, 2).to(device=W.device, dtype=W.dtype)
         cells = (W[:, :C].T[:, None, :] + W[:, C:2 * C].T[None, :, :] + b).reshape(S, -1)
         return cells, theta @ W[:, 2 * C:].T
@@ -272,7 +273,7 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
         table, undecided = self._table_in_network_dtype(unique)
         n, s = undecided.nonzero(as_tuple=True)
         if len(n):
-            table[n, s] = self._float64_values(unique[n], s).argmax(-1)
+            table[n, s] = self._float64_values(unique, n, s).argmax(-1)
         return table[inverse.to(table.device)]
 
     def _table_in_network_dtype(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -301,14 +302,12 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
         self._value_blocks(theta, consume)
         return table, undecided
 
-    def _float64_values(self, theta: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """The network's values in float64 at (type, state) pairs: theta (P, 2), state (P,); (P, 5)."""
-        C = self.spec.num_cells
-        layers = list(self.q_network.children())
-        W, b = layers[0].weight.double(), layers[0].bias.double()
-        x, y = state // C, state % C
-        h = W[:, x].T + W[:, C + y].T + b + theta.to(W) @ W[:, 2 * C:].T  # (P, H)
-        for layer in layers[1:]:
+    def _float64_values(self, theta: torch.Tensor, type_index: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """The network's values in float64 at (type, state) pairs, (P, 5): the types ``theta`` (N, 2), and
+        per pair ``type_index`` (P,) into them and ``state`` (P,)."""
+        cells, type_part = self._first_layer(theta, torch.float64)
+        h = cells[state] + type_part[type_index]  # (P, H)
+        for layer in list(self.q_network.children())[1:]:
             if isinstance(layer, nn.LeakyReLU):
                 h = nn.functional.leaky_relu(h, layer.negative_slope)
             else:
