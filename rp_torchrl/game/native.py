@@ -39,7 +39,7 @@ import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, NamedTuple
+from typing import Callable, Iterator, NamedTuple
 
 import torch
 
@@ -175,6 +175,17 @@ def _build(cc: str, target: Path, flags: tuple[str, ...]) -> None:
         os.replace(built, target)
 
 
+def _on_threads(count: int, run: Callable[[int, int], int]) -> list[int]:
+    """``run(lo, hi)`` over ``range(count)`` cut into torch's thread count of ranges, each on its own thread
+    (ctypes releases the GIL); the C calls' statuses."""
+    threads = max(1, min(torch.get_num_threads(), count))
+    bounds = [count * i // threads for i in range(threads + 1)]
+    if threads == 1:
+        return [run(0, count)]
+    with ThreadPoolExecutor(threads) as pool:
+        return list(pool.map(lambda i: run(bounds[i], bounds[i + 1]), range(threads)))
+
+
 @functools.lru_cache(maxsize=8)
 def _neighbourhood(n: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The stencil offsets (5,) int64 and ``valid[j, c]`` (5, C) uint8, as the C loop reads them
@@ -210,17 +221,7 @@ def backward_sums(r: torch.Tensor, wx: torch.Tensor, wy: torch.Tensor, steps: in
     V = torch.empty_like(R)
     offsets, valid = _neighbourhood(n)
     pointers = [ctypes.c_void_p(t.data_ptr()) for t in (WX, WY, R, V, offsets, valid)]
-    threads = max(1, min(torch.get_num_threads(), blocks))
-    bounds = [blocks * i // threads for i in range(threads + 1)]
-
-    def run(i: int) -> int:
-        return lib.backward_sums(bounds[i], bounds[i + 1], n, steps, *pointers)
-
-    if threads == 1:
-        status = [run(0)]
-    else:
-        with ThreadPoolExecutor(threads) as pool:
-            status = list(pool.map(run, range(threads)))
+    status = _on_threads(blocks, lambda lo, hi: lib.backward_sums(lo, hi, n, steps, *pointers))
     if any(status):
         raise MemoryError("the compiled G loop could not allocate its scratch buffer")
     return V.movedim(0, 2).reshape(C, C, blocks * lanes)[..., :b]
@@ -322,20 +323,13 @@ def greedy_tables(cells: torch.Tensor, type_part: torch.Tensor, layers: list[tup
     bias_ptrs = (ctypes.c_void_p * len(layers))(*(b.data_ptr() for b in biases))
     table = torch.empty(N, S, dtype=torch.int64)
     undecided = torch.empty(N, S, dtype=torch.uint8)
-    threads = max(1, min(torch.get_num_threads(), N))
-    bounds = [N * i // threads for i in range(threads + 1)]
 
-    def run(i: int) -> int:
-        return lib.greedy_tables(bounds[i], bounds[i + 1], S, len(layers), dims_t.data_ptr(), widths[-1],
-                                 cells_p.data_ptr(), type_p.data_ptr(), weight_ptrs, bias_ptrs,
-                                 negative_slope, tol, table.data_ptr(), undecided.data_ptr())
+    def run(lo: int, hi: int) -> int:
+        return lib.greedy_tables(lo, hi, S, len(layers), dims_t.data_ptr(), widths[-1], cells_p.data_ptr(),
+                                 type_p.data_ptr(), weight_ptrs, bias_ptrs, negative_slope, tol, table.data_ptr(),
+                                 undecided.data_ptr())
 
-    if threads == 1:
-        status = [run(0)]
-    else:
-        with ThreadPoolExecutor(threads) as pool:
-            status = list(pool.map(run, range(threads)))
-    if any(status):
+    if any(_on_threads(N, run)):
         return None
     return table, undecided.bool()
 
