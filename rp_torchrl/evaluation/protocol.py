@@ -251,9 +251,10 @@ def run_protocol(policy: TypeConditionedPolicy, inference: TypeInference, spec: 
     uniforms, ``sample_rows * horizon * 8`` bytes, and the episodes, a quarter of that). In the exact
     mode the inference pass does not depend on the policy: it is computed once per (inference module,
     protocol, seed) and kept in ``cache_dir``, so the runs of a sweep share it (a policy that reads the
-    posterior runs the pass with its scoring, and leaves its estimates there for the others). ``cfg.shard`` runs a slice of the test types (:func:`shard_type_index`). ``partner``: what
-    x really is (a :class:`~rp_torchrl.game.partners.PartnerModel`, docs/partners.md; None: docs/game.md's x,
-    the model the inference assumes); the regret is measured against the best response to x's true table.
+    posterior runs the pass with its scoring, and leaves its estimates there for the others).
+    ``cfg.shard`` runs a slice of the test types (:func:`shard_type_index`). ``partner``: what x really is
+    (a :class:`~rp_torchrl.game.partners.PartnerModel`, docs/partners.md; None: docs/game.md's x, the
+    model the inference assumes); the regret is measured against the best response to x's true table.
 
     Resuming: the test phase keeps its state in ``checkpoint_file`` every ``cfg.checkpoint_every``
     episodes and at a signal (``stop``, a :class:`~rp_torchrl.stop.StopRequest`, polled where the state is

@@ -147,7 +147,9 @@ class AdaptDQNPolicy(TypeConditionedPolicy):
     Reads ``observation_aug`` (the 52 inputs that :class:`~rp_torchrl.envs.ThetaTransform`
     writes) or, where it is absent, builds it from ``x_cell``, ``y_cell`` and ``theta_t``; writes
     ``action_value`` (the network's output) and, through TorchRL's ``QValueModule``, ``action`` (its
-    argmax: the lowest action among exact ties) and ``chosen_action_value``.
+    argmax: the lowest action among exact ties) and ``chosen_action_value``. The exact evaluator reads
+    :meth:`action_table` instead: the float64 network's greedy action at every state, which can differ
+    from the float32 forward's argmax only where its top two values are within float32 round-off.
 
     Examples:
         >>> from tensordict import TensorDict

@@ -156,8 +156,11 @@ class RegressionStep:
     layer from the cells, no one-hot inputs) and the backward pass is written out, without an
     autograd graph: the network is four small Linear layers, so per step the graph's bookkeeping
     costs more than the arithmetic. The first layer's weight gradient is two ``index_add_`` of the
-    (B, H) gradient into the one-hot columns plus a (2, B) x (B, H) product for theta's columns. The
-    gradients equal autograd's to float32 round-off (tests/test_dqn.py); the update is :class:`FusedAdamStep`.
+    (B, H) gradient into the one-hot columns plus a (2, B) x (B, H) product for theta's columns. On the
+    CPU in float32 the same step runs compiled from C (:class:`~rp_torchrl.game.native.RegressionKernel`,
+    ``mlp.c``: the layers are too narrow for the BLAS to run near the core's speed); elsewhere, or with
+    ``RP_TORCHRL_NATIVE=0``, as the torch ops. Both give autograd's gradients to float32 round-off
+    (tests/test_dqn.py); the update is :class:`FusedAdamStep`.
 
     Examples:
         >>> from rp_torchrl.policies.dqn import q_values_from_cells
