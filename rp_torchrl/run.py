@@ -66,6 +66,9 @@ class RunContext:
     progress: bool = True
     resume: bool = False  # continue the killed run whose checkpoints lie in output_dir
     stop: StopRequest = field(default_factory=StopRequest)  # set by SIGTERM / SIGINT within resumable()
+    # the resolved config, written to run_started.yaml by resumable() once its signal handler is in place
+    # (the file says the run can be stopped and resumed; None: a resumed run, whose file is there already)
+    started_config: str | None = None
     _bars: list = field(default_factory=list)
 
     @property
@@ -215,6 +218,8 @@ def resumable(ctx: RunContext):
     if ctx.progress:  # a bar for every table build (best responses, J / G tables, regret picks)
         show_progress_bars(lambda desc, total: ctx.progress_bar(total, desc))
     with ctx.stop.installed(), redirect:
+        if ctx.started_config is not None:  # after the handler: a SIGTERM from now on stops at a checkpoint
+            atomic_write_bytes(ctx.output_dir / STARTED_CONFIG, ctx.started_config.encode())
         try:
             yield
         except Interrupted as stop:
@@ -492,7 +497,6 @@ def make_context(cfg: DictConfig) -> RunContext:
     log.info("run folder %s, device %s, seed %d%s; the resolved config:\n%s", output_dir, device, cfg.seed,
              ", resuming the run there" if resume else "", resolved_config(cfg).rstrip())
     output_dir.mkdir(parents=True, exist_ok=True)
-    if not resume:
-        atomic_write_bytes(output_dir / STARTED_CONFIG, resolved_config(cfg).encode())
     return RunContext(output_dir=output_dir, device=device, seed=cfg.seed, cache_dir=cache_dir, logger=logger,
-                      progress=bool(cfg.progress), resume=resume)
+                      progress=bool(cfg.progress), resume=resume,
+                      started_config=None if resume else resolved_config(cfg))

@@ -352,7 +352,7 @@ def test_a_posterior_policys_pass_is_kept_for_the_point_estimate_policies(tmp_pa
     cfg = EvalConfig(type_step=1.0, runs=3, episodes=4)
     pool = PoolPolicy.from_grid(1.0, spec)
     live = run_protocol(pool, BayesInference(spec, grid_step=0.5), spec, cfg, seed=1)
-    risk = RiskPoolPolicy.from_grids(grid_step=0.5, eps=0.1, spec=spec, cache_dir=tmp_path)
+    risk = RiskPoolPolicy.from_grids(grid_step=0.5, eps=1.0, spec=spec, cache_dir=tmp_path)
     run_protocol(risk, BayesInference(spec, grid_step=0.5), spec, cfg, seed=1, cache_dir=tmp_path)
     assert len(list(tmp_path.glob("inference_pass-*.pt"))) == 1
     stamp = next(tmp_path.glob("inference_pass-*.pt")).stat().st_mtime_ns
