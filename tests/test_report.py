@@ -144,6 +144,8 @@ def test_no_runs_is_a_clear_error(tmp_path, capsys):
     assert exit_info.value.code == 2 and "is not a folder" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # runs the whole notebook (20 s on a busy host); the figures' functions are tested on their own
+# in test_report_figures.py
 def test_notebook_draws_the_figures_and_the_table(sweep, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")

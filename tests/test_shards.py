@@ -65,6 +65,8 @@ def test_bad_shards_are_refused(shard, message):
         EvalConfig(type_step=0.5, mode="rollout", shard="1/2")
 
 
+@pytest.mark.slow  # a two-job joblib sweep of train.py (35 s on a busy host); the merge itself is checked
+# bit for bit in process by test_merged_shards_are_the_whole_run_bit_for_bit above
 def test_a_sweep_over_shards_through_joblib_reports_the_whole_run(tmp_path):
     """``python train.py -m eval.shard=1/2,2/2 launcher=joblib`` and one unsharded run: the report merges the
     two shards into one run whose arrays equal the unsharded run's, and names a missing shard."""
