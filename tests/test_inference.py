@@ -241,6 +241,19 @@ def test_banded_soft_bellman_and_feature_counts_equal_the_reference():
     assert torch.equal(phi, cell_features(SPEC))
 
 
+def test_banded_feature_counts_refuse_a_kernel_off_the_stencil():
+    """d0^T K^H runs on the 5-point stencil: a kernel that jumps further is refused, not miscounted."""
+    P, phi = single_agent_kernel(SPEC), cell_features(SPEC)
+    policy = x_policy(theta_grid(1.0))
+    jumpy = P.clone()
+    jumpy[:, 0, 0] -= 0.1
+    jumpy[:, 0, 24] += 0.1  # from the corner to the far corner
+    with pytest.raises(ValueError, match="5-point neighbourhood"):
+        expected_feature_counts_banded(policy, jumpy, phi, start=SPEC.start_x, gamma=GAMMA, horizon=HORIZON)
+    mu_dense = expected_feature_counts(policy, jumpy, phi, SPEC.start_x, GAMMA, HORIZON)  # the reference takes it
+    assert torch.isfinite(mu_dense).all()
+
+
 # ----------------------------------------------------------------------------- the one inference pass
 def pass_modules() -> dict[str, TypeInference]:
     return {"mce": MCEIRLInference(SPEC), "mce_fast": MCEIRLInference(SPEC, eta=0.01, init=(0.5, -0.5)),

@@ -99,10 +99,18 @@ def test_flags_the_compiler_refuses_fall_back_to_the_portable_build(monkeypatch,
 def test_switched_off_or_off_the_cpu_it_declines(monkeypatch):
     r = torch.zeros(25, 25, 3, dtype=torch.float64)
     w = torch.zeros(5, 25, 25, 3, dtype=torch.float64)
+    policy, k_in = torch.full((3, 25, 5), 0.2, dtype=torch.float64), torch.zeros(5, 5, 25, dtype=torch.float64)
+    from rp_torchrl.game.sampling import kernel_move_table, partner_move_table
+
+    moves = partner_move_table(policy, GameSpec())
     monkeypatch.setenv(native.ENV_SWITCH, "0")
     assert native.backward_sums(r, w[:, :, :1], w, 10, 5) is None
+    assert native.row_powers(policy, k_in, 0, 10, 5) is None
+    assert native.partner_walker(moves) is None
     monkeypatch.delenv(native.ENV_SWITCH)
     assert native.backward_sums(r.float(), w[:, :, :1].float(), w.float(), 10, 5) is None  # float32: not its loop
+    assert native.row_powers(policy.float(), k_in, 0, 10, 5) is None
+    assert native.partner_walker(kernel_move_table(GameSpec())) is not None or native.library() is None
     from rp_torchrl.envs import GatheringEnv
 
     env = GatheringEnv(batch_size=3, seed=0, dtype=torch.float64)  # a float64 env: the step's torch ops
@@ -177,6 +185,96 @@ def test_a_bad_action_is_refused_by_the_compiled_step_too():
     td["action"] = torch.tensor([0, 1, 5, 2])
     with pytest.raises(ValueError, match=r"action must be in 0\.\.4; got \[5\]"):
         env.step(td)
+
+
+# ---------------------------------------------------------------------- x's episodes (moves.c)
+@pytest.mark.parametrize("rows, horizon, given", [(4410 // 7, 500, False), (300, 37, True), (1, 1, False)])
+def test_compiled_partner_walks_give_the_torch_loops_episodes(monkeypatch, rows, horizon, given):
+    """PartnerSampler.sample compiled and as torch ops: the same cells and actions, from a generator (whose
+    draws the compiled path takes a block of steps at a time) and from given uniforms; rows beyond one of
+    the loop's chunks and a start cell per row."""
+    if native.library() is None:
+        pytest.skip("the compiled walker cannot be built here")
+    from rp_torchrl.game import soft_bellman_policy
+    from rp_torchrl.game.sampling import PartnerSampler
+
+    spec = GameSpec(horizon=horizon)
+    sampler = PartnerSampler(soft_bellman_policy(theta_grid(0.25), spec).policy, spec)
+    g = torch.Generator().manual_seed(5)
+    types = torch.randint(0, 81, (rows,), generator=g)
+    start = torch.randint(0, 25, (rows,), generator=g)
+    uniforms = torch.rand(horizon, rows, generator=g, dtype=torch.float64) if given else None
+    monkeypatch.setattr("rp_torchrl.game.sampling.UNIFORM_BLOCK", 4096)  # several blocks of steps
+    for dtype in (torch.uint8, torch.long):
+        fast, slow = _both(monkeypatch, lambda: sampler.sample(types, torch.Generator().manual_seed(9), start=start,
+                                                              dtype=dtype, uniforms=uniforms))
+        for a, b in zip(fast, slow):
+            assert a.dtype == b.dtype == dtype and a.shape == (rows, horizon) and torch.equal(a, b)
+
+
+@pytest.mark.parametrize("bad", [1.0, -0.25, float("nan")])
+def test_a_uniform_outside_the_unit_interval_is_refused_on_both_paths(monkeypatch, bad):
+    from rp_torchrl.game import soft_bellman_policy
+    from rp_torchrl.game.sampling import PartnerSampler
+
+    spec = GameSpec(horizon=20)
+    sampler = PartnerSampler(soft_bellman_policy(theta_grid(1.0), spec).policy, spec)
+    uniforms = torch.rand(20, 9, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    uniforms[13, 4] = bad
+    for switch in (None, "0"):
+        if switch is None:
+            monkeypatch.delenv(native.ENV_SWITCH, raising=False)
+        else:
+            monkeypatch.setenv(native.ENV_SWITCH, switch)
+        with pytest.raises(ValueError, match=r"uniforms must lie in \[0, 1\)"):
+            sampler.sample(torch.arange(9), uniforms=uniforms)
+
+
+# ---------------------------------------------------------------------- d0^T K^H (stencil.c)
+@pytest.mark.skipif(not FMA_CPU, reason="torch's addcmul fuses multiply-adds only with AVX2 / AVX-512")
+@pytest.mark.parametrize("rows, start, steps", [(81, 0, 500), (17, 12, 9), (1, 24, 1)])
+def test_compiled_row_power_gives_the_torch_loops_bits_and_the_matrix_power(monkeypatch, rows, start, steps):
+    """``d0^T K^H`` compiled and as torch ops: the same bits, for row counts that are not multiples of the
+    loop's lanes; and both the dense matrix power's to round-off."""
+    if native.library() is None:
+        pytest.skip("the compiled loop cannot be built here")
+    from rp_torchrl.game import soft_bellman_policy
+    from rp_torchrl.game.kernels import single_agent_kernel
+    from rp_torchrl.game.soft_bellman import start_row_power
+
+    spec = GameSpec()
+    policy = soft_bellman_policy(theta_grid(0.25), spec).policy[:rows]
+    P = single_agent_kernel(spec)
+    fast, slow = _both(monkeypatch, lambda: start_row_power(policy, P, spec.gamma, start, steps))
+    assert torch.equal(fast, slow)
+    K = spec.gamma * torch.einsum("nca,acd->ncd", policy, P)
+    dense = torch.linalg.matrix_power(K, steps)[:, start]
+    torch.testing.assert_close(fast, dense, rtol=0, atol=1e-15)  # measured: 4e-16 at H = 500
+
+
+# ---------------------------------------------------------------------- (I - gamma P_pi)^{-1} B (banded.c)
+@pytest.mark.skipif(not FMA_CPU, reason="torch's addcmul fuses multiply-adds only with AVX2 / AVX-512")
+@pytest.mark.parametrize("rows, columns", [(81, 1), (33, 2), (1, 3)])
+def test_compiled_policy_solve_gives_the_torch_ops_bits_and_the_dense_solve(monkeypatch, rows, columns):
+    """The policy-evaluation solve of the soft-Bellman Newton steps compiled (the band alone) and as torch
+    ops (the dense system, then the banded elimination): the same bits, for batches that are not
+    multiples of the loop's lanes; and both the dense LU's solution to round-off."""
+    if native.library() is None:
+        pytest.skip("the compiled loop cannot be built here")
+    from rp_torchrl.game import soft_bellman_policy
+    from rp_torchrl.game.kernels import single_agent_kernel
+    from rp_torchrl.game.soft_bellman import solve_policy_system_
+
+    spec = GameSpec()
+    policy = soft_bellman_policy(theta_grid(0.25), spec).policy[:rows]
+    P = single_agent_kernel(spec)
+    B = torch.randn(25, columns, rows, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    fast, slow = _both(monkeypatch, lambda: solve_policy_system_(policy, P.permute(1, 2, 0).contiguous(), spec.gamma,
+                                                                 B.clone(), spec.size))
+    assert torch.equal(fast, slow)
+    system = torch.eye(25, dtype=torch.float64) - spec.gamma * torch.einsum("nca,acd->ncd", policy, P)
+    dense = torch.linalg.solve(system, B.permute(2, 0, 1)).permute(1, 2, 0)
+    torch.testing.assert_close(fast, dense, rtol=0, atol=1e-11)  # measured: ~1e-12 (the values reach ~100)
 
 
 # ---------------------------------------------------------------------- greedy tables (mlp.c)

@@ -63,6 +63,26 @@ def neighbour_mask(n: int, device=None) -> torch.Tensor:
                         for o in stencil_offsets(n)])
 
 
+def grid_side(C: int) -> int | None:
+    """The side n of an n x n grid of C cells, or None if C is not a square."""
+    n = int(round(C**0.5))
+    return n if n * n == C else None
+
+
+def stencil_weights(M: torch.Tensor, n: int) -> torch.Tensor:
+    """``W[j, ..., c] = M[..., c, c + o_j]`` for the 5 offsets ``o_j`` of :func:`stencil_offsets`,
+    zero where ``c + o_j`` is not ``c`` or one of its grid neighbours; ``M`` (..., C, C) -> (5, ..., C)."""
+    C = n * n
+    cells = torch.arange(C, device=M.device)
+    mask = neighbour_mask(n, M.device)
+    return torch.stack([M[..., cells, (cells + o).clamp(0, C - 1)] * mask[j] for j, o in enumerate(stencil_offsets(n))])
+
+
+def on_stencil(M: torch.Tensor, n: int) -> bool:
+    """Whether every row of ``M`` (..., C, C) puts all its mass on the 5-point neighbourhood of its cell."""
+    return bool(torch.allclose(stencil_weights(M, n).sum(0), M.sum(-1), rtol=0, atol=1e-15))
+
+
 def cell_features(spec: GameSpec, dtype=torch.float64, device=None) -> torch.Tensor:
     """Features ``phi(c) = ([c == fruit_1], [c == fruit_2])`` of every cell, shape (C, 2)."""
     phi = torch.zeros(spec.num_cells, 2, dtype=dtype, device=device)

@@ -13,8 +13,8 @@ A policy is given to the operators as probabilities ``pi[b, s, a]`` (a determini
 one-hot); ``s = x * C + y`` in the factored MDP.
 
 Each agent moves at most to a neighbouring cell, so in the factored MDP one step of either agent
-is a 5-point stencil (:func:`stencil_weights`). The episode totals G, and partial sums of J's
-series, are computed backwards with those stencils (:meth:`FactoredMDP.discounted_sums` for any
+is a 5-point stencil (:func:`~rp_torchrl.game.kernels.stencil_weights`). The episode totals G, and
+partial sums of J's series, are computed backwards with those stencils (:meth:`FactoredMDP.discounted_sums` for any
 (MDP, policy) pairs: every G of the project; :meth:`FactoredMDP.shared_policy_sums` for every MDP
 with each of a few deterministic tables, where y's step becomes a GEMM: the J bounds of the
 least-regret picks).
@@ -30,7 +30,8 @@ from typing import Callable
 import torch
 
 from . import native
-from .kernels import joint_reward, neighbour_mask, single_agent_kernel, start_distribution, stencil_offsets
+from .kernels import (grid_side, joint_reward, on_stencil, single_agent_kernel, start_distribution, stencil_offsets,
+                      stencil_weights)
 from .soft_bellman import soft_bellman_policy
 from .spec import GameSpec
 
@@ -222,8 +223,8 @@ class FactoredMDP(TabularMDP):
         """``G = sum_{t=1}^{H} E[R(s_t)] = D_0 . sum_{t<H} P_pi^t R`` under ``pi`` (B, S, A), exact, (B,).
 
         Evaluated backwards, ``V_{t+1} = R + P_pi V_t``, with both agents' moves as 5-point stencils
-        (:func:`stencil_weights`): a step costs ~10 multiply-adds per joint state instead of ~50
-        for the dense (C, C) blocks of :meth:`episode_totals_reference`; chunks of ``chunk`` MDPs
+        (:func:`~rp_torchrl.game.kernels.stencil_weights`): a step costs ~10 multiply-adds per joint state
+        instead of ~50 for the dense (C, C) blocks of :meth:`episode_totals_reference`; chunks of ``chunk`` MDPs
         keep the weights in cache. Falls back to the reference where a kernel leaves the stencil.
         """
         if not self.is_stencil:
@@ -234,8 +235,8 @@ class FactoredMDP(TabularMDP):
     def is_stencil(self) -> bool:
         """Whether every move of both agents stays within a cell's 5-point neighbourhood (docs/game.md's kernel)."""
         if not hasattr(self, "_is_stencil"):
-            n = _grid_side(self.num_cells)
-            self._is_stencil = n is not None and _covers(self.agent_kernel, n) and _covers(self.partner_kernel, n)
+            n = grid_side(self.num_cells)
+            self._is_stencil = n is not None and on_stencil(self.agent_kernel, n) and on_stencil(self.partner_kernel, n)
         return self._is_stencil
 
     def discounted_sums(self, pi: torch.Tensor, steps: int, *, discount: float = 1.0,
@@ -250,7 +251,7 @@ class FactoredMDP(TabularMDP):
         source can be built, else as torch ops (:func:`_backward_sums`).
         """
         B, C = pi.shape[0], self.num_cells
-        n = _grid_side(C)
+        n = grid_side(C)
         reward = (self.reward if reward is None else reward).to(torch.float64)
         out = torch.empty(B, dtype=torch.float64, device=pi.device)
         if native.enabled() and pi.device.type == "cpu":
@@ -276,7 +277,7 @@ class FactoredMDP(TabularMDP):
         other terms add exact zeros), so both ways give the same bits.
         """
         b, C = pi.shape[0], self.num_cells
-        n = _grid_side(C)
+        n = grid_side(C)
         top, action = pi.max(-1)
         if bool((top == 1).all()):
             agent = stencil_weights(self.agent_kernel, n).to(torch.float64)  # (5, A, C): P[a, y, y + o_j]
@@ -304,7 +305,7 @@ class FactoredMDP(TabularMDP):
         if not self.is_stencil:
             raise ValueError("shared_policy_sums needs kernels whose moves stay within the 5-point neighbourhood")
         B, C = self.batch_size, self.num_cells
-        n = _grid_side(C)
+        n = grid_side(C)
         cells = torch.arange(C, device=tables.device)
         wx_all = stencil_weights(self.partner_kernel, n).permute(0, 2, 1)[:, :, None]  # (5, x, 1, B)
         start = _xyb(self.start.to(torch.float64), C)
@@ -363,27 +364,7 @@ class FactoredMDP(TabularMDP):
         return (self.partner_kernel.transpose(-1, -2) @ e).reshape(B, C * C)
 
 
-
 # ---------------------------------------------------------------- 5-point stencils
-def _grid_side(C: int) -> int | None:
-    n = int(round(C**0.5))
-    return n if n * n == C else None
-
-
-def stencil_weights(M: torch.Tensor, n: int) -> torch.Tensor:
-    """``W[j, ..., c] = M[..., c, c + o_j]`` for the 5 offsets ``o_j`` of :func:`stencil_offsets`,
-    zero where ``c + o_j`` is not ``c`` or one of its grid neighbours; ``M`` (..., C, C) -> (5, ..., C)."""
-    C = n * n
-    cells = torch.arange(C, device=M.device)
-    mask = neighbour_mask(n, M.device)
-    return torch.stack([M[..., cells, (cells + o).clamp(0, C - 1)] * mask[j] for j, o in enumerate(stencil_offsets(n))])
-
-
-def _covers(M: torch.Tensor, n: int) -> bool:
-    """Whether every row of ``M`` (..., C, C) puts all its mass on the 5-point neighbourhood."""
-    return bool(torch.allclose(stencil_weights(M, n).sum(0), M.sum(-1), rtol=0, atol=1e-15))
-
-
 def _xyb(values: torch.Tensor, C: int) -> torch.Tensor:
     """(b, S) with ``s = x * C + y`` -> (x, y, b), contiguous."""
     return values.reshape(-1, C, C).permute(1, 2, 0).contiguous()

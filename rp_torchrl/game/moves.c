@@ -66,3 +66,44 @@ int gathering_step(int64_t B, int64_t C, int64_t actions, const double *u, const
     }
     return 0;
 }
+
+/* Steps t0..t1-1 of x's episodes: PartnerSampler.sample (rp_torchrl/game/sampling.py), the same draws from
+ * the same uniforms. At step t row i draws the pick p from its uniform at its row offset, writes
+ * x_actions[i, t] = label[p] and, but for the last step, x_cells[i, t + 1] = cell[p] (x_cells and x_actions
+ * are (N, T), row-major), then goes on from next[p]; offset[i] is left at the row after step t1 - 1. The
+ * uniforms of the steps come in groups of R rows, (N / R, t1 - t0, R): row i = g * R + r reads
+ * u[g, t - t0, r] (one group, R = N: time-major (t1 - t0, N); a group per test type and episode: each
+ * type's random stream writes its uniforms in place). Rows [first, last), a chunk of rows at a time over
+ * all the steps, so the reads of a step are independent and their cache misses overlap, and a chunk's
+ * output lines stay in cache across steps. Returns 0, or 1 + the index in u of a uniform outside [0, 1)
+ * (the rows' outputs are then incomplete). */
+int64_t partner_walks(int64_t first, int64_t last, int64_t N, int64_t t0, int64_t t1, int64_t T, int64_t R,
+                      int64_t width, const double *threshold, const uint8_t *label, const uint8_t *cell,
+                      const int32_t *next, int32_t *offset, const double *u, uint8_t *x_cells, uint8_t *x_actions) {
+    const double w = (double)width;
+    const int64_t steps = t1 - t0;
+    int32_t at[CHUNK];
+    int64_t base[CHUNK];  /* where row i's uniform of step t0 is; each later step's is R further on */
+    for (int64_t lo = first; lo < last; lo += CHUNK) {
+        const int64_t hi = lo + CHUNK < last ? lo + CHUNK : last;
+        for (int64_t i = lo; i < hi; i++) {
+            at[i - lo] = offset[i];
+            base[i - lo] = (i / R) * steps * R + i % R;
+        }
+        for (int64_t t = t0; t < t1; t++) {
+            const double *ut = u + (t - t0) * R;
+            for (int64_t i = lo; i < hi; i++)
+                if (!(ut[base[i - lo]] >= 0.0 && ut[base[i - lo]] < 1.0)) return 1 + (t - t0) * R + base[i - lo];
+            for (int64_t i = lo; i < hi; i++) {
+                const double scaled = ut[base[i - lo]] * w;
+                const int32_t slot = at[i - lo] + (int32_t)scaled;
+                const int32_t p = 2 * slot + (scaled < threshold[slot]);
+                x_actions[i * T + t] = label[p];
+                if (t + 1 < T) x_cells[i * T + t + 1] = cell[p];
+                at[i - lo] = next[p];
+            }
+        }
+        for (int64_t i = lo; i < hi; i++) offset[i] = at[i - lo];
+    }
+    return 0;
+}

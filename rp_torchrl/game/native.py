@@ -9,7 +9,14 @@
   (over a million pairs) run through it.
 * ``moves.c``: one step of :class:`~rp_torchrl.envs.GatheringEnv`, whose ~20 batched gathers and index
   operations cost more in torch's per-call overhead than in arithmetic at the batch sizes of the
-  protocol; the same draws, so the same bits.
+  protocol; and :func:`partner_walker`, whole episodes of x for
+  :class:`~rp_torchrl.game.sampling.PartnerSampler` (500 steps of four gathers each as torch ops). The
+  same draws, so the same bits.
+* ``stencil.c`` also holds :func:`row_powers`, ``d0^T K^H`` of MCE-IRL's expected feature counts as 500
+  row-vector steps of the 5-point stencil, each block of rows in a core's L1 cache (as torch ops, 2,500
+  small calls an episode); and ``banded.c`` the policy-evaluation solve ``(I - gamma P_pi)^{-1} B`` of the
+  soft-Bellman Newton steps (:func:`policy_solve_`), built band only. Both repeat the torch ops' arithmetic
+  operation for operation: the same bits.
 * ``mlp.c``: AdaptDQN's network, whose layers (64 -> 32 -> 16 -> 5) are too narrow for the BLAS's
   blocking: :func:`greedy_tables`, the greedy action at every (type, state) pair (the exact evaluator
   asks for 4,410 x 625 an episode), float32 with the near-ties marked for the caller to decide in
@@ -18,8 +25,9 @@
 
 Nothing depends on them: where no compiler is found, the build fails, the tensors are not of the
 dtype or device the C code takes, or ``RP_TORCHRL_NATIVE=0`` is set, :func:`backward_sums`,
-:func:`gathering_step`, :func:`greedy_tables` and :func:`regression_kernel` return None and the caller
-runs its torch ops (a warning says why once). The
+:func:`gathering_step`, :func:`row_powers`, :func:`partner_walker`, :func:`greedy_tables` and
+:func:`regression_kernel` return None (:func:`policy_solve_` False) and the caller runs its torch ops (a
+warning says why once). The
 library is built once per source, compiler and CPU into ``$RP_TORCHRL_CACHE/native`` (default
 ``~/.cache/rp_torchrl/native``), with the host's vector flags, or portable ones where the compiler
 refuses those (another architecture's).
@@ -49,7 +57,7 @@ from .spec import NUM_ACTIONS
 
 log = logging.getLogger("rp_torchrl")
 
-SOURCES = tuple(Path(__file__).with_name(name) for name in ("stencil.c", "moves.c", "mlp.c"))
+SOURCES = tuple(Path(__file__).with_name(name) for name in ("stencil.c", "moves.c", "mlp.c", "banded.c"))
 # -march=native: the host's vector width (hence the CPU in the library's key); no -ffast-math, and
 # -ffp-contract=off so that the only fused multiply-adds are the explicit fma() calls
 FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-ffp-contract=off", "-std=c99", "-shared", "-fPIC")
@@ -81,8 +89,8 @@ def switched_off() -> Iterator[None]:
 
 @functools.lru_cache(maxsize=1)
 def library() -> ctypes.CDLL | None:
-    """The compiled ``stencil.c``, ``moves.c`` and ``mlp.c``, built if needed; None (one warning) where they
-    cannot be."""
+    """The compiled ``stencil.c``, ``moves.c``, ``mlp.c`` and ``banded.c``, built if needed; None (one warning)
+    where they cannot be."""
     try:
         return _load()
     except (OSError, subprocess.SubprocessError, RuntimeError) as error:
@@ -149,6 +157,13 @@ def _load() -> ctypes.CDLL:
     lib.stencil_lanes.restype = ctypes.c_int
     lib.backward_sums.restype = ctypes.c_int
     lib.backward_sums.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 6
+    lib.row_lanes.restype = ctypes.c_int
+    lib.row_powers.restype = ctypes.c_int
+    lib.row_powers.argtypes = [ctypes.c_int64] * 3 + [ctypes.c_int] * 4 + [ctypes.c_void_p] * 5
+    lib.policy_solve.restype = ctypes.c_int
+    lib.policy_solve.argtypes = [ctypes.c_int64] * 3 + [ctypes.c_int] * 4 + [ctypes.c_double] + [ctypes.c_void_p] * 3
+    lib.partner_walks.restype = ctypes.c_int64
+    lib.partner_walks.argtypes = [ctypes.c_int64] * 8 + [ctypes.c_void_p] * 8
     lib.gathering_step.restype = ctypes.c_int
     lib.gathering_step.argtypes = [ctypes.c_int64] * 3 + [ctypes.c_void_p] * 2 + [ctypes.c_int64] + \
         [ctypes.c_void_p] * 3 + [ctypes.c_int64] + [ctypes.c_void_p] * 17 + \
@@ -175,9 +190,9 @@ def _build(cc: str, target: Path, flags: tuple[str, ...]) -> None:
         os.replace(built, target)
 
 
-def _on_threads(count: int, run: Callable[[int, int], int]) -> list[int]:
+def on_threads(count: int, run: Callable[[int, int], int]) -> list[int]:
     """``run(lo, hi)`` over ``range(count)`` cut into torch's thread count of ranges, each on its own thread
-    (ctypes releases the GIL); the C calls' statuses."""
+    (ctypes calls and torch's ops release the GIL); the calls' results (for the C loops, their statuses)."""
     threads = max(1, min(torch.get_num_threads(), count))
     bounds = [count * i // threads for i in range(threads + 1)]
     if threads == 1:
@@ -221,10 +236,98 @@ def backward_sums(r: torch.Tensor, wx: torch.Tensor, wy: torch.Tensor, steps: in
     V = torch.empty_like(R)
     offsets, valid = _neighbourhood(n)
     pointers = [ctypes.c_void_p(t.data_ptr()) for t in (WX, WY, R, V, offsets, valid)]
-    status = _on_threads(blocks, lambda lo, hi: lib.backward_sums(lo, hi, n, steps, *pointers))
+    status = on_threads(blocks, lambda lo, hi: lib.backward_sums(lo, hi, n, steps, *pointers))
     if any(status):
         raise MemoryError("the compiled G loop could not allocate its scratch buffer")
     return V.movedim(0, 2).reshape(C, C, blocks * lanes)[..., :b]
+
+
+def row_powers(policy: torch.Tensor, k_in: torch.Tensor, start: int, steps: int, n: int) -> torch.Tensor | None:
+    """``d0^T K^steps`` (N, C) with ``d0 = e_start`` and ``K = sum_a pi[., a] (gamma P[a])`` for policies
+    ``policy`` (N, C, A), from ``k_in[a, j, c] = gamma P[a, c + o_j, c]`` (A, 5, C), 0 off the grid
+    (``stencil.c``), or None where the compiled loop is not available (the caller then runs its torch ops,
+    which give the same bits). Blocks of rows run on torch's thread count.
+    """
+    if not enabled() or policy.device.type != "cpu" or policy.dtype != torch.float64:
+        return None
+    lib = library()
+    if lib is None:
+        return None
+    policy, k_in = policy.contiguous(), k_in.to(torch.float64).contiguous()
+    N, C, A = policy.shape
+    out = torch.empty(N, C, dtype=torch.float64)
+    offsets, valid = _neighbourhood(n)
+    pointers = [ctypes.c_void_p(t.data_ptr()) for t in (policy, k_in, offsets, valid, out)]
+    status = on_threads(-(-N // lib.row_lanes()),
+                         lambda lo, hi: lib.row_powers(lo, hi, N, n, A, steps, start, *pointers))
+    if any(status):
+        raise MemoryError("the compiled row loop could not allocate its scratch buffers")
+    return out
+
+
+def policy_solve_(policy: torch.Tensor, P_by_cell: torch.Tensor, gamma: float, B: torch.Tensor,
+                  bandwidth: int) -> bool:
+    """``X = (I - gamma P_pi)^{-1} B`` into ``B`` (C, M, N), in place, for policies (N, C, A) and the kernel
+    laid out ``P[a, c, c']`` at ``[c, c', a]`` (``banded.c``): what
+    :func:`~rp_torchrl.game.soft_bellman.solve_policy_system_` computes as torch ops, with the same bits.
+    False (nothing done) where the compiled loop is not available: not float64 on the CPU. Chunks of the
+    batch run on torch's thread count."""
+    if (not enabled() or B.device.type != "cpu"
+            or any(t.dtype != torch.float64 for t in (policy, P_by_cell, B)) or not B.is_contiguous()):
+        return False
+    lib = library()
+    if lib is None:
+        return False
+    policy, P_by_cell = policy.contiguous(), P_by_cell.contiguous()
+    (N, C, A), M = policy.shape, B.shape[1]
+    pointers = [ctypes.c_void_p(t.data_ptr()) for t in (policy, P_by_cell, B)]
+    status = on_threads(N, lambda lo, hi: lib.policy_solve(lo, hi, N, C, A, M, int(bandwidth), float(gamma),
+                                                           *pointers))
+    if any(status):
+        raise MemoryError("the compiled policy solve could not allocate its scratch buffer")
+    return True
+
+
+def partner_walker(moves) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], None] | None:
+    """Steps of x's episodes as :meth:`~rp_torchrl.game.sampling.PartnerSampler.sample` draws them from
+    the :class:`~rp_torchrl.game.sampling.MoveTable` ``moves`` (its ``next`` table), compiled (``moves.c``),
+    or None where that cannot run: not on the CPU, tables wider than uint8 (grids over 255 cells) or int32.
+
+    The walker ``walk(offset, uniforms, x_cells, x_actions, t0)`` takes the walkers' row offsets (N,) int32
+    and the uniforms of steps ``t0, t0 + 1, ...``, float64, (steps, N) or in groups of R rows (N / R, steps, R)
+    (row ``g * R + r`` reads ``uniforms[g, t, r]``); it writes x's action at each step, and its cell after
+    it but for the last step, into ``x_actions[:, t]`` and ``x_cells[:, t + 1]`` ((N, T) uint8, contiguous),
+    and moves ``offset`` on, in place. It raises ValueError for a uniform outside [0, 1), as the torch ops'
+    check does. It reads the tables' laws as they are now: after
+    :meth:`~rp_torchrl.game.sampling.MoveTable.set_laws`, ask for a new walker.
+    """
+    if (not enabled() or moves.device.type != "cpu" or moves.index_dtype != torch.int32
+            or moves.table("label").dtype != torch.uint8 or moves.table("cell").dtype != torch.uint8):
+        return None
+    lib = library()
+    if lib is None:
+        return None
+    tables = [moves.threshold, moves.table("label"), moves.table("cell"), moves.table("next", torch.int32)]
+
+    def walk(offset: torch.Tensor, uniforms: torch.Tensor, x_cells: torch.Tensor, x_actions: torch.Tensor,
+             t0: int = 0) -> None:
+        u = (uniforms[None] if uniforms.ndim == 2 else uniforms).to(torch.float64).contiguous()  # (G, steps, R)
+        G, steps, R = u.shape
+        N, T = G * R, x_cells.shape[-1]
+        for t, shape, dtype in ((offset, (N,), torch.int32), (x_cells, (N, T), torch.uint8),
+                                (x_actions, (N, T), torch.uint8)):
+            if t.shape != shape or t.dtype != dtype or not t.is_contiguous():
+                raise ValueError(f"partner walker: expected a contiguous {dtype} tensor of shape {shape}; "
+                                 f"got {t.dtype} {tuple(t.shape)}")
+        if not 0 <= t0 <= t0 + steps <= T:
+            raise ValueError(f"partner walker: steps {t0}..{t0 + steps - 1} are outside 0..{T - 1}")
+        pointers = [ctypes.c_void_p(t.data_ptr()) for t in (*tables, offset, u, x_cells, x_actions)]
+        bad = [s for s in on_threads(N, lambda lo, hi: lib.partner_walks(lo, hi, N, t0, t0 + steps, T, R, moves.width,
+                                                                        *pointers)) if s]
+        if bad:
+            raise ValueError(f"uniforms must lie in [0, 1); got {u.view(-1)[bad[0] - 1].item()!r}")
+
+    return walk
 
 
 class Moved(NamedTuple):
@@ -329,7 +432,7 @@ def greedy_tables(cells: torch.Tensor, type_part: torch.Tensor, layers: list[tup
                                  type_p.data_ptr(), weight_ptrs, bias_ptrs, negative_slope, tol, table.data_ptr(),
                                  undecided.data_ptr())
 
-    if any(_on_threads(N, run)):
+    if any(on_threads(N, run)):
         return None
     return table, undecided.bool()
 

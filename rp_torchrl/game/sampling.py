@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import torch
 
+from . import native
 from .kernels import single_agent_kernel
 from .solvers import first_argmin
 from .spec import NUM_ACTIONS, GameSpec
@@ -35,6 +36,10 @@ from .spec import NUM_ACTIONS, GameSpec
 #: one type solved in different batches differ by up to ~1e-9 here, well below it, and a law's error from
 #: it (< 1e-7 per outcome) is far below what any sample can show
 ALIAS_TOL = 1e-7
+
+#: uniforms the compiled sampler draws at a time (a block of steps for all rows, 16 MB): a generator's draws
+#: come in the torch loop's order whatever the block
+UNIFORM_BLOCK = 1 << 21
 
 
 def alias_table(probs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -276,23 +281,38 @@ class PartnerSampler:
                uniforms: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """One episode per row of ``types`` (N,) (type indices): ``(x_cells, x_actions)``, (N, T).
 
-        The uniforms of the steps come from ``generator`` (one (N,) draw per step), or are given:
-        ``uniforms`` (T, N) float64 in [0, 1), time-major (e.g. drawn per test type, so that a row's
-        episode does not depend on the other rows: :mod:`rp_torchrl.game.streams`)."""
+        The uniforms of the steps come from ``generator`` (one (N,) draw per step), or are given, float64 in
+        [0, 1): ``uniforms`` (T, N), time-major, or in groups of R rows (N / R, T, R), row ``g * R + r``
+        reading ``uniforms[g, t, r]`` (e.g. a group per test type and episode, each drawn from the type's own
+        stream, so that a row's episode does not depend on the other rows: :mod:`rp_torchrl.game.streams`)."""
         spec, C = self.spec, self.spec.num_cells
         T = spec.horizon if horizon is None else int(horizon)
-        if uniforms is not None and (uniforms.shape != (T, types.shape[0]) or uniforms.dtype != torch.float64):
-            raise ValueError(f"uniforms must be float64 of shape (T, N) = ({T}, {types.shape[0]}); "
-                             f"got {uniforms.dtype} {tuple(uniforms.shape)}")
+        N = types.shape[0]
+        if uniforms is not None:
+            grouped = uniforms.ndim == 3 and uniforms.shape[1] == T and uniforms.shape[0] * uniforms.shape[2] == N
+            if uniforms.dtype != torch.float64 or not (grouped or uniforms.shape == (T, N)):
+                raise ValueError(f"uniforms must be float64 of shape (T, N) = ({T}, {N}) or (N / R, T, R); "
+                                 f"got {uniforms.dtype} {tuple(uniforms.shape)}")
         if T < 1:
             raise ValueError(f"horizon must be an integer >= 1; got {horizon!r}")
-        N = types.shape[0]
         x = torch.as_tensor(spec.start_x if start is None else start, dtype=torch.long, device=self.device).expand(N)
         if x.numel() and (x.min() < 0 or x.max() >= C):
             raise ValueError(f"start must be cell indices in 0..{C - 1}; "
                              f"got values in {x.min().item()}..{x.max().item()}")
-        moves = self.moves
-        offset = moves.row_offset(x * self.num_types + types.to(self.device).long())  # (N,) the walkers' rows
+        offset = self.moves.row_offset(x * self.num_types + types.to(self.device).long())  # (N,) the walkers' rows
+        walk = native.partner_walker(self.moves)
+        if walk is None:
+            if uniforms is not None and not bool(((uniforms >= 0) & (uniforms < 1)).all()):
+                raise ValueError("uniforms must lie in [0, 1)")
+            x_cells, x_actions = self._walk(offset, x, T, generator, uniforms, dtype)
+            return x_cells.T.contiguous(), x_actions.T.contiguous()
+        x_cells, x_actions = self._walk_compiled(walk, offset, x, T, generator, uniforms)
+        return x_cells.to(dtype), x_actions.to(dtype)
+
+    def _walk(self, offset: torch.Tensor, x: torch.Tensor, T: int, generator: torch.Generator | None,
+              uniforms: torch.Tensor | None, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """The episodes as torch ops, (T, N) each: a step is one draw and three gathers."""
+        N, moves = x.shape[0], self.moves
         label, cell = moves.table("label", dtype), moves.table("cell", dtype)
         nxt = moves.table("next", moves.index_dtype)
         # time-major: each step writes one contiguous row, straight from the gathers
@@ -304,13 +324,32 @@ class PartnerSampler:
             if uniforms is None:
                 torch.rand(N, generator=generator, dtype=torch.float64, device=self.device, out=u)
             else:
-                u = uniforms[t]
+                u = uniforms[t] if uniforms.ndim == 2 else uniforms[:, t].reshape(N)
             pick = moves.draw(offset, u)
             torch.index_select(label, 0, pick, out=x_actions[t])
             if t + 1 < T:
                 torch.index_select(cell, 0, pick, out=x_cells[t + 1])
                 offset = nxt.index_select(0, pick)
-        return x_cells.T.contiguous(), x_actions.T.contiguous()
+        return x_cells, x_actions
+
+    def _walk_compiled(self, walk, offset: torch.Tensor, x: torch.Tensor, T: int, generator: torch.Generator | None,
+                       uniforms: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The same episodes by the compiled walker (:func:`~rp_torchrl.game.native.partner_walker`), uint8
+        (N, T) each. A generator's uniforms come a block of steps at a time, in the order of the torch loop's
+        one draw a step (a CPU generator's draws of (t, N) are its draws of N, t times)."""
+        N = x.shape[0]
+        x_cells = torch.empty(N, T, dtype=torch.uint8)
+        x_actions = torch.empty(N, T, dtype=torch.uint8)
+        x_cells[:, 0] = x
+        offset = offset.to(torch.int32).clone()  # moved on in place
+        if uniforms is not None:
+            walk(offset, uniforms, x_cells, x_actions)
+            return x_cells, x_actions
+        block = max(1, UNIFORM_BLOCK // max(N, 1))
+        for t0 in range(0, T, block):
+            walk(offset, torch.rand(min(T, t0 + block) - t0, N, generator=generator, dtype=torch.float64),
+                 x_cells, x_actions, t0)
+        return x_cells, x_actions
 
 
 def sample_partner_episode(policy: torch.Tensor, spec: GameSpec, generator: torch.Generator | None = None,

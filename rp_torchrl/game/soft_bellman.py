@@ -16,7 +16,10 @@ stopping rule for the whole batch). :func:`solve_soft_bellman_banded` and
 :func:`expected_feature_counts_banded` compute the same quantities with the problem's structure:
 a move changes the cell index by at most ``size`` (one grid row), so ``I - gamma P_pi`` is banded,
 and it is strictly diagonally dominant (its off-diagonal row sums are ``gamma < 1``), so Gaussian
-elimination needs no pivoting and creates no fill-in outside the band (:func:`solve_banded_`).
+elimination needs no pivoting and creates no fill-in outside the band (:func:`solve_banded_`);
+and a move stays within a cell's 5-point neighbourhood, so ``d0^T K^H`` is H steps of that stencil
+(:func:`start_row_power`). On the CPU both run compiled (:mod:`rp_torchrl.game.native`), with the
+torch ops' bits.
 
 Source: agent x's behaviour model in the experiments of Ghosh, Tschiatschek, Mahdavi and Singla,
 *Towards Deployment of Robust AI Agents for Human-Machine Partnerships* (arXiv:1910.02330).
@@ -28,7 +31,8 @@ from typing import NamedTuple
 
 import torch
 
-from .kernels import partner_reward, single_agent_kernel
+from . import native
+from .kernels import grid_side, neighbour_mask, on_stencil, partner_reward, single_agent_kernel, stencil_offsets
 from .spec import GameSpec, check_theta
 
 
@@ -146,13 +150,27 @@ def soft_max(q: torch.Tensor, tau: float) -> tuple[torch.Tensor, torch.Tensor]:
 def policy_system(policy: torch.Tensor, P_by_cell: torch.Tensor, gamma: float) -> torch.Tensor:
     """``I - gamma P_pi`` for policies (N, C, A), batch last (C, C, N), as :func:`solve_banded_` takes it.
 
-    ``P_by_cell`` is ``P[a, c, c']`` laid out at ``[c, c', a]``: row c of ``P_pi`` is one
-    (C', A) @ (A, N) product, so the batch-last layout comes without a transposing copy.
+    ``P_by_cell`` is ``P[a, c, c']`` laid out at ``[c, c', a]``. ``P_pi[c, c'] = sum_a P[a, c, c'] pi[c, a]``
+    as one product and a fused multiply-add an action, in order (what ``banded.c`` computes).
     """
-    system = torch.bmm(P_by_cell, policy.permute(1, 2, 0))  # P_pi[n, c, c'] at [c, c', n]
+    pi = policy.permute(1, 2, 0)  # pi[n, c, a] at [c, a, n]
+    system = P_by_cell[:, :, 0, None] * pi[:, None, 0]  # P_pi[n, c, c'] at [c, c', n]
+    for a in range(1, P_by_cell.shape[-1]):
+        system.addcmul_(P_by_cell[:, :, a, None], pi[:, None, a])
     system.mul_(-gamma)
     system.diagonal(dim1=0, dim2=1).add_(1.0)
     return system
+
+
+def solve_policy_system_(policy: torch.Tensor, P_by_cell: torch.Tensor, gamma: float, B: torch.Tensor,
+                         bandwidth: int) -> torch.Tensor:
+    """``X = (I - gamma P_pi)^{-1} B`` for policies (N, C, A) and right-hand sides B (C, M, N), batch last,
+    contiguous, overwritten by X (returned): :func:`solve_banded_` on :func:`policy_system`. Compiled on the
+    CPU (``banded.c``: the band alone, a chunk of systems at a time), else as those torch ops: the same bits.
+    """
+    if native.policy_solve_(policy, P_by_cell, gamma, B, bandwidth):
+        return B
+    return solve_banded_(policy_system(policy, P_by_cell, gamma), B, bandwidth)
 
 
 def solve_soft_bellman_banded(reward: torch.Tensor, P: torch.Tensor, gamma: float, tau: float = 1.0, *,
@@ -160,7 +178,7 @@ def solve_soft_bellman_banded(reward: torch.Tensor, P: torch.Tensor, gamma: floa
                               bandwidth: int | None = None) -> SoftBellmanSolution:
     """:func:`solve_soft_bellman` by the same Newton iteration, with a per-element stopping rule.
 
-    Iterate k: ``V_k = (I - gamma P_{pi_k})^{-1} (R + tau H(pi_k))`` (:func:`solve_banded_`),
+    Iterate k: ``V_k = (I - gamma P_{pi_k})^{-1} (R + tau H(pi_k))`` (:func:`solve_policy_system_`),
     ``Q_k = R + gamma P V_k``, ``T(V_k) = tau logsumexp(Q_k / tau)``, ``pi_{k+1} = softmax(Q_k / tau)``.
     An element stops once its residual ``|T(V_k) - V_k|_inf < tol``, which costs nothing (the
     backup is needed for pi_{k+1} anyway), and returns ``(pi_{k+1}, Q_k, T(V_k))``, the reference's
@@ -191,7 +209,7 @@ def solve_soft_bellman_banded(reward: torch.Tensor, P: torch.Tensor, gamma: floa
     for _ in range(max_iter):
         entropy = -(pi * torch.log(pi.clamp_min(1e-300))).sum(-1)
         rhs = (r + tau * entropy).T[:, None].contiguous()  # (C, 1, n)
-        v = solve_banded_(policy_system(pi, P_by_cell, gamma), rhs, bandwidth)[:, 0].T
+        v = solve_policy_system_(pi, P_by_cell, gamma, rhs, bandwidth)[:, 0].T
         q = backup(r, v)
         pi, v_new = soft_max(q, tau)
         residual = (v_new - v).abs().amax(-1)
@@ -240,22 +258,58 @@ def expected_feature_counts(policy: torch.Tensor, P: torch.Tensor, phi: torch.Te
     return (occupancy @ phi.to(K))[..., 0, :]
 
 
-def _row_times_power(row: torch.Tensor, K: torch.Tensor, h: int) -> torch.Tensor:
-    """``row @ K^h`` for row vectors (N, 1, C) and matrices (N, C, C), without forming K^h.
+def start_row_power(policy: torch.Tensor, P: torch.Tensor, gamma: float, start: int, steps: int) -> torch.Tensor:
+    """``d0^T K^steps`` with ``d0 = e_start`` and ``K = gamma * P_pi`` for policies (N, C, A) and a kernel
+    P (A, C, C) of an n x n grid that keeps every move within a cell's 5-point neighbourhood: (N, C).
 
-    Binary powering, except for the top 3 bits of h: a squaring (C^3 multiply-adds) costs several
-    row-vector products (C^2 each, but memory-bound at this size), so K is squared only up to
-    ``K^(2^j)``, ``j = bit_length(h) - 3``, and the row then takes ``h >> j`` (at most 7) products with it.
+    ``steps`` row-vector steps ``v_{t+1} = v_t K`` in the stencil's pull form,
+    ``v_{t+1}[c] = sum_j K[c + o_j, c] v_t[c + o_j]`` (the neighbourhood is symmetric), with
+    ``K[c + o_j, c] = sum_a pi[c + o_j, a] gamma P[a, c + o_j, c]`` read from x's policy at each cell's
+    neighbours (:func:`row_step_weights`): five multiply-adds a cell and step, ~60k for the paper's 500
+    steps against ~125k for squarings of K, and no (N, C, C) matrix. Compiled on the CPU (``stencil.c``,
+    :func:`~rp_torchrl.game.native.row_powers`), else as torch ops: the same bits either way.
     """
-    j = max(h.bit_length() - 3, 0)
-    power = K
-    for bit in range(j):  # the low bits of h, by squaring
-        if (h >> bit) & 1:
-            row = row @ power
-        power = power @ power
-    for _ in range(h >> j):  # the top bits: repeated products with K^(2^j)
-        row = row @ power
-    return row
+    C = P.shape[-1]
+    n = grid_side(C)
+    if n is None:
+        raise ValueError(f"start_row_power needs the kernel of an n x n grid; got {C} cells")
+    cells = torch.arange(C, device=P.device)
+    source = torch.stack([(cells + o).clamp(0, C - 1) for o in stencil_offsets(n)])  # c + o_j, (5, C)
+    weight = neighbour_mask(n, P.device).to(torch.float64) * gamma  # gamma on the grid, 0 off it, (5, C)
+    k_in = P.to(torch.float64)[:, source, cells] * weight  # gamma P[a, c + o_j, c], (A, 5, C)
+    policy = policy.to(torch.float64)
+    out = native.row_powers(policy, k_in, start, steps, n)
+    if out is not None:
+        return out
+    v = torch.zeros(C, policy.shape[0], dtype=torch.float64, device=policy.device)
+    v[start] = 1.0
+    return _stencil_steps(row_step_weights(policy, k_in, source), v, steps, n).T
+
+
+def row_step_weights(policy: torch.Tensor, k_in: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
+    """``w[j, c, i] = sum_a pi_i[c + o_j, a] k_in[a, j, c]`` (5, C, N), batch last, for policies (N, C, A),
+    ``k_in`` (A, 5, C) and the neighbours ``source[j, c] = c + o_j`` (5, C): one product, then one fused
+    multiply-add an action (what ``stencil.c`` computes)."""
+    pi_in = policy.permute(1, 2, 0).contiguous()[source]  # pi[i, c + o_j, a] at [j, c, a, i], (5, C, A, N)
+    w = pi_in[:, :, 0] * k_in[0, :, :, None]
+    for a in range(1, k_in.shape[0]):
+        w.addcmul_(pi_in[:, :, a], k_in[a, :, :, None])
+    return w
+
+
+def _stencil_steps(w: torch.Tensor, v: torch.Tensor, steps: int, n: int) -> torch.Tensor:
+    """``v_steps`` of ``v_{t+1}[c] = sum_j w[j, c] v_t[c + o_j]``, w (5, C, N), v (C, N) -> (C, N): one
+    product, then one fused multiply-add a neighbour in stencil order (what ``stencil.c`` computes). v is
+    zero-padded by n cells, so each neighbour is a slice; off-grid terms have weight 0 and add nothing."""
+    C = n * n
+    pads = [torch.zeros(C + 2 * n, *v.shape[1:], dtype=v.dtype, device=v.device) for _ in range(2)]
+    pads[0][n:n + C] = v
+    for t in range(steps):
+        source, target = pads[t % 2], pads[(t + 1) % 2][n:n + C]
+        torch.mul(w[0], source[n:n + C], out=target)
+        for j, o in enumerate(stencil_offsets(n)[1:], 1):
+            target.addcmul_(w[j], source[n + o:n + o + C])
+    return pads[steps % 2][n:n + C].clone()
 
 
 def expected_feature_counts_banded(policy: torch.Tensor, P: torch.Tensor, phi: torch.Tensor, *, start: int,
@@ -263,8 +317,9 @@ def expected_feature_counts_banded(policy: torch.Tensor, P: torch.Tensor, phi: t
                                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`expected_feature_counts` with the banded solve: ``mu = (d0^T - d0^T K^H) W``.
 
-    ``K = gamma * P_pi``; ``d0^T K^H`` by squarings of K and row-vector products (:func:`_row_times_power`);
-    ``W = (I - K)^{-1} phi`` by :func:`solve_banded_` (``I - K`` is banded and diagonally dominant).
+    ``K = gamma * P_pi``; ``d0^T K^H`` by H row-vector steps (:func:`start_row_power`: P must keep every move
+    within a cell's 5-point neighbourhood, as the game's kernel does);
+    ``W = (I - K)^{-1} phi`` by :func:`solve_policy_system_` (``I - K`` is banded and diagonally dominant).
     Returns ``(mu, W)``: W (..., C, F) is also the infinite-horizon discounted feature count from
     every cell, i.e. the gradient of the soft values in the reward weights, ``dV / dtheta = W`` for
     ``R = phi theta`` (the soft Bellman envelope theorem). Shapes: policy (..., C, A), P (A, C, C),
@@ -273,12 +328,16 @@ def expected_feature_counts_banded(policy: torch.Tensor, P: torch.Tensor, phi: t
     P = P.to(torch.float64)
     bandwidth = kernel_bandwidth(P) if bandwidth is None else int(bandwidth)
     batch, C, F = policy.shape[:-2], P.shape[1], phi.shape[-1]
+    n = grid_side(C)
+    if n is None or not on_stencil(P, n):
+        raise ValueError("expected_feature_counts_banded needs a kernel that keeps every move within a cell's "
+                         "5-point neighbourhood on an n x n grid, as the game's does; expected_feature_counts "
+                         "takes any kernel")
     policy = policy.to(torch.float64).reshape(-1, C, P.shape[0])
-    K = torch.einsum("nca,acd->ncd", policy, P).mul_(gamma)  # (N, C, C), strided: bmm reads it as it is
-    row = _row_times_power(K[:, start:start + 1, :], K, horizon - 1)  # d0^T K^H = (d0^T K) K^(H-1), (N, 1, C)
-    system = policy_system(policy, P.permute(1, 2, 0).contiguous(), gamma)  # (C, C, N)
-    # a fresh copy (C, F, N): solve_banded_ overwrites it, and .contiguous() could hand back phi itself
-    features = phi.to(K)[:, :, None].expand(C, F, K.shape[0]).clone(memory_format=torch.contiguous_format)
-    W = solve_banded_(system, features, bandwidth).permute(2, 0, 1)  # (N, C, F)
-    mu = W[:, start] - (row @ W)[:, 0]
+    row = start_row_power(policy, P, gamma, start, horizon)  # d0^T K^H, (N, C)
+    # a fresh copy (C, F, N): the solve overwrites it, and .contiguous() could hand back phi itself
+    features = phi.to(policy)[:, :, None].expand(C, F, policy.shape[0]).clone(memory_format=torch.contiguous_format)
+    P_by_cell = P.permute(1, 2, 0).contiguous()
+    W = solve_policy_system_(policy, P_by_cell, gamma, features, bandwidth).permute(2, 0, 1)  # (N, C, F)
+    mu = W[:, start] - (row[:, None] @ W)[:, 0]
     return mu.reshape(*batch, F), W.reshape(*batch, C, F)

@@ -72,3 +72,93 @@ int backward_sums(int64_t first, int64_t last, int n, int steps, const double *w
     free(u);
     return 0;
 }
+
+/* Row vectors under a single agent's kernel, d0^T K^H: soft_bellman.start_row_power in
+ * rp_torchrl/game/soft_bellman.py, whose torch ops (row_step_weights, then _stencil_steps) this computes
+ * operation for operation (the same bits). With K = gamma * P_pi and its pull weights on the 5-point
+ * stencil (the neighbourhood is symmetric),
+ *
+ *     w[j, c] = K[c + o_j, c] = sum_a pi[c + o_j, a] * k_in[a, j, c],   k_in[a, j, c] = gamma P[a, c + o_j, c]
+ *     v_0 = e_start,   v_{t+1}[c] = sum_j w[j, c] v_t[c + o_j]
+ *
+ * each sum one product, then one fused multiply-add a term in order. k_in is 0 off the grid, and an
+ * off-grid term reads the cell itself with its zero weight: fma(0, v, acc) = acc.
+ *
+ * Layout: ROW_LANES rows side by side, the lane innermost; a block's weights and rows (about 22 KB)
+ * stay in a core's L1 cache for all the steps. */
+#define ROW_LANES 16
+
+int row_lanes(void) { return ROW_LANES; }
+
+static void block_steps(int C, int steps, const double *w, double *v, double *u, const int *neighbour) {
+    double *from = v, *to = u;
+    for (int t = 0; t < steps; t++) {
+        for (int c = 0; c < C; c++) {
+            const int *at = neighbour + 5 * c;
+            const double *v0 = from + at[0], *v1 = from + at[1], *v2 = from + at[2], *v3 = from + at[3],
+                         *v4 = from + at[4];
+            const double *w0 = w + c * ROW_LANES, *w1 = w0 + C * ROW_LANES, *w2 = w1 + C * ROW_LANES,
+                         *w3 = w2 + C * ROW_LANES, *w4 = w3 + C * ROW_LANES;
+            double *restrict out = to + c * ROW_LANES;
+            for (int l = 0; l < ROW_LANES; l++) {  /* the five terms in a register, one store */
+                double acc = w0[l] * v0[l];
+                acc = fma(w1[l], v1[l], acc);
+                acc = fma(w2[l], v2[l], acc);
+                acc = fma(w3[l], v3[l], acc);
+                acc = fma(w4[l], v4[l], acc);
+                out[l] = acc;
+            }
+        }
+        double *swap = from;
+        from = to;
+        to = swap;
+    }
+    if (from != v) memcpy(v, from, sizeof(double) * C * ROW_LANES);
+}
+
+/* Blocks [first, last) of ROW_LANES rows of policy (N, C, A); k_in (A, 5, C); off (5,), valid (5, C) as
+ * for backward_sums; out (N, C): row i's d0^T K^steps. Returns 0, or -1 if scratch could not be allocated. */
+int row_powers(int64_t first, int64_t last, int64_t N, int n, int A, int steps, int start, const double *policy,
+               const double *k_in, const int64_t *off, const uint8_t *valid, double *out) {
+    const int C = n * n;
+    double *w = malloc(sizeof(double) * 5 * C * ROW_LANES), *v = malloc(sizeof(double) * C * ROW_LANES),
+           *u = malloc(sizeof(double) * C * ROW_LANES);
+    int *neighbour = malloc(sizeof(int) * 5 * C);  /* where term j of cell c reads v, in doubles */
+    if (w == NULL || v == NULL || u == NULL || neighbour == NULL) {
+        free(w);
+        free(v);
+        free(u);
+        free(neighbour);
+        return -1;
+    }
+    for (int c = 0; c < C; c++)
+        for (int j = 0; j < 5; j++) neighbour[5 * c + j] = (valid[j * C + c] ? c + (int)off[j] : c) * ROW_LANES;
+    for (int64_t b = first; b < last; b++) {
+        const int64_t i0 = b * ROW_LANES;
+        for (int j = 0; j < 5; j++)
+            for (int c = 0; c < C; c++) {
+                const int source = valid[j * C + c] ? c + (int)off[j] : c;
+                double *wjc = w + (j * C + c) * ROW_LANES;
+                for (int l = 0; l < ROW_LANES; l++) {
+                    if (i0 + l >= N) {  /* a padding lane: no kernel, a zero row */
+                        wjc[l] = 0.0;
+                        continue;
+                    }
+                    const double *pi = policy + ((i0 + l) * C + source) * A;
+                    double acc = pi[0] * k_in[j * C + c];
+                    for (int a = 1; a < A; a++) acc = fma(pi[a], k_in[(a * 5 + j) * C + c], acc);
+                    wjc[l] = acc;
+                }
+            }
+        memset(v, 0, sizeof(double) * C * ROW_LANES);
+        for (int l = 0; l < ROW_LANES; l++) v[start * ROW_LANES + l] = 1.0;
+        block_steps(C, steps, w, v, u, neighbour);
+        for (int l = 0; l < ROW_LANES && i0 + l < N; l++)
+            for (int c = 0; c < C; c++) out[(i0 + l) * C + c] = v[c * ROW_LANES + l];
+    }
+    free(w);
+    free(v);
+    free(u);
+    free(neighbour);
+    return 0;
+}

@@ -12,6 +12,8 @@ import hashlib
 
 import torch
 
+from .native import on_threads
+
 
 def stream_seed(seed: int, key: int) -> int:
     """A 63-bit seed for the stream of ``key`` under the run's ``seed``: distinct (seed, key) pairs get
@@ -23,3 +25,20 @@ def stream_seed(seed: int, key: int) -> int:
 def stream_generators(seed: int, keys, device=None) -> list[torch.Generator]:
     """One generator per key, seeded by :func:`stream_seed`."""
     return [torch.Generator(device=device).manual_seed(stream_seed(seed, int(key))) for key in keys]
+
+
+def fill_from_streams(generators: list[torch.Generator], out: torch.Tensor) -> torch.Tensor:
+    """``out[k]`` filled with float64 uniforms in [0, 1) from ``generators[k]``, in place, each slice in its
+    generator's order (as one ``torch.rand`` of that shape would draw them); the generators are independent,
+    so their slices are drawn on torch's threads. Returns ``out``."""
+    if out.dtype != torch.float64 or out.shape[0] != len(generators) or not out.is_contiguous():
+        raise ValueError(f"out must be a contiguous float64 tensor with one slice per generator ({len(generators)}); "
+                         f"got {out.dtype} {tuple(out.shape)}")
+
+    def fill(lo: int, hi: int) -> int:
+        for k in range(lo, hi):
+            torch.rand(out.shape[1:], generator=generators[k], dtype=torch.float64, device=out.device, out=out[k])
+        return 0
+
+    on_threads(len(generators), fill)
+    return out

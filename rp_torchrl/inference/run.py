@@ -29,7 +29,7 @@ from tensordict import TensorDict
 from ..game.partners import Population
 from ..game.sampling import PartnerSampler
 from ..game.spec import GameSpec
-from ..game.streams import stream_generators
+from ..game.streams import fill_from_streams, stream_generators
 if TYPE_CHECKING:  # the pass only calls the modules' methods: no import of base at run time
     from .base import TypeInference
 
@@ -99,18 +99,15 @@ def streamed_episodes(sampler: PartnerSampler, type_idx: torch.Tensor, *, type_k
     dtype = torch.uint8 if sampler.spec.num_cells <= 256 else torch.long
 
     def draw(e: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
-        # Sampled row (k * n + j) * R + r is episode e + j of run r of type k: for each type and episode one
-        # (T, R) block of its stream fills a contiguous slab of the time-major uniforms.
-        uniforms = torch.empty(T, K, n, R, dtype=torch.float64, device=device)
-        for k, generator in enumerate(generators):
-            for j in range(n):
-                uniforms[:, k, j] = torch.rand(T, R, generator=generator, dtype=torch.float64, device=device)
+        # Sampled row (k * n + j) * R + r is episode e + j of run r of type k: type k's stream writes its
+        # episodes' (T, R) blocks in order, in place, and the sampler reads them as groups of R rows.
+        uniforms = fill_from_streams(generators, torch.empty(K, n, T, R, dtype=torch.float64, device=device))
         if schedule is None:
             rows = torch.arange(K, device=device).repeat_interleave(n * R)  # the type of each sampled row
             types = type_idx[rows * R]
         else:  # sampled row (k * n + j) * R + r plays the table of partner k * R + r in episode e + j
             types = schedule(e, n).to(device).view(K, R, n).transpose(1, 2).reshape(-1)
-        cells, actions = sampler.sample(types, dtype=dtype, uniforms=uniforms.view(T, K * n * R))
+        cells, actions = sampler.sample(types, dtype=dtype, uniforms=uniforms.view(K * n, T, R))
         # back to the pass's layout, partner-major: row k * R + r, episode j (a copy of one byte a step)
         return tuple(x.view(K, n, R, -1).transpose(1, 2).reshape(K * R, n, -1) for x in (cells, actions))
 
