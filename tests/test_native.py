@@ -210,6 +210,12 @@ def test_compiled_partner_walks_give_the_torch_loops_episodes(monkeypatch, rows,
                                                               dtype=dtype, uniforms=uniforms))
         for a, b in zip(fast, slow):
             assert a.dtype == b.dtype == dtype and a.shape == (rows, horizon) and torch.equal(a, b)
+    if given:  # the same uniforms in groups of R rows, (N / R, T, R), as the protocol's streams lay them out
+        R = 30
+        grouped = uniforms.view(horizon, rows // R, R).permute(1, 0, 2).contiguous()
+        fast_g, slow_g = _both(monkeypatch, lambda: sampler.sample(types, start=start, uniforms=grouped))
+        for a, b, c in zip(fast_g, slow_g, fast):
+            assert torch.equal(a, b) and torch.equal(a, c.long())
 
 
 @pytest.mark.parametrize("bad", [1.0, -0.25, float("nan")])
