@@ -13,6 +13,7 @@ import torch
 
 from rp_torchrl.game import GameSpec, gathering_mdp, native, theta_grid
 from rp_torchrl.game.solvers import policy_probs
+from rp_torchrl.game.tables import pair_returns
 
 FMA_CPU = torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512")
 
@@ -27,7 +28,7 @@ def _both(monkeypatch, compute):
 
 @pytest.fixture(scope="module")
 def pairs():
-    """37 (type, table) pairs (not a multiple of the loop's 32 lanes) on the paper's game, tables of mixed actions."""
+    """37 (type, table) pairs (not a multiple of the loop's 16 lanes) on the paper's game, tables of mixed actions."""
     spec = GameSpec(horizon=120)
     g = torch.Generator().manual_seed(3)
     types = torch.randint(0, 441, (37,), generator=g)
@@ -56,6 +57,33 @@ def test_compiled_loop_gives_the_torch_loops_bits(monkeypatch, pairs, kind):
     # and both are the dense forward propagation's G, to round-off
     if kind == "tables":
         torch.testing.assert_close(fast, mdps.episode_totals_reference(pi, spec.horizon), rtol=0, atol=1e-10)
+
+
+@pytest.mark.skipif(not FMA_CPU, reason="torch's addcmul fuses multiply-adds only with AVX2 / AVX-512")
+def test_the_compiled_table_loop_gives_the_one_hot_loops_bits(monkeypatch, pairs):
+    """pair_returns builds each block's weights in C from the tables (FactoredMDP.table_totals): the same
+    G, bit for bit, as the torch loop on the one-hot tables of the selected MDPs, for pairs that share
+    types and tables in any order."""
+    if native.library() is None:
+        pytest.skip("the compiled loop cannot be built here")
+    spec, mdps, tables = pairs
+    g = torch.Generator().manual_seed(1)
+    mdp_idx, table_idx = torch.randint(0, 37, (53,), generator=g), torch.randint(0, 37, (53,), generator=g)
+    assert mdps.table_totals(mdp_idx, table_idx, tables, spec.horizon) is not None  # the compiled path runs
+    fast, slow = _both(monkeypatch, lambda: pair_returns(mdps, mdp_idx, table_idx, tables, spec.horizon, rows=20))
+    assert native.table_sums(*(torch.zeros(1),) * 6, 1, 5) is None  # switched off: declined
+    assert torch.equal(fast, slow)
+    expected = mdps.select(mdp_idx).episode_totals_reference(policy_probs(tables[table_idx], 5), spec.horizon)
+    torch.testing.assert_close(fast, expected, rtol=0, atol=1e-10)
+
+
+def test_a_table_with_an_action_outside_the_game_is_refused_before_the_compiled_loop(pairs):
+    spec, mdps, tables = pairs
+    for bad in (-1, 5):
+        broken = tables.clone()
+        broken[3, 100] = bad
+        with pytest.raises(ValueError, match="policy actions must be in 0..4"):
+            pair_returns(mdps, torch.arange(4), torch.arange(4), broken, spec.horizon)
 
 
 def test_without_the_library_the_torch_loop_runs(monkeypatch, caplog, pairs):

@@ -117,15 +117,21 @@ def _best_responses(ctx: BenchContext, spec: GameSpec, types: torch.Tensor) -> F
 
 
 def _g_pairs(ctx: BenchContext, spec: GameSpec) -> Figure:
-    """G of (type, table) pairs one by one (no shared table): random tables at random types of Theta_0.1."""
+    """G of (type, table) pairs one by one (no shared table), as the protocol's evaluator solves them
+    (:func:`~rp_torchrl.game.tables.pair_returns`): random tables at random types of Theta_0.1."""
     pairs = 64 if ctx.quick else 1024
     g = torch.Generator().manual_seed(0)
-    mdps = gathering_mdp(theta_grid(0.1), spec).select(torch.randint(0, 441, (pairs,), generator=g))
-    pi = policy_probs(torch.randint(0, 5, (pairs, spec.num_states), generator=g), 5)
+    mdps = gathering_mdp(theta_grid(0.1), spec)
+    types = torch.randint(0, 441, (pairs,), generator=g)
+    tables = torch.randint(0, 5, (pairs, spec.num_states), generator=g)
     built = native.library() is not None  # built (or found) before the clock starts
-    seconds, fast = timed(lambda: mdps.discounted_sums(pi, spec.horizon))
+
+    def solve() -> torch.Tensor:
+        return pair_returns(mdps, types, torch.arange(pairs), tables, spec.horizon)
+
+    seconds, fast = timed(solve)
     with native.switched_off():
-        ref_seconds, slow = timed(lambda: mdps.discounted_sums(pi, spec.horizon))
+        ref_seconds, slow = timed(solve)
     return Figure(SECTION, "G of one (type, table) pair", 1e3 * seconds / pairs, "ms", "torch loop (before)",
                   1e3 * ref_seconds / pairs,
                   note=(f"{pairs} pairs, {ctx.threads} thread(s); "

@@ -268,6 +268,28 @@ class FactoredMDP(TabularMDP):
             out[lo:hi] = (_xyb(self.start[lo:hi].to(torch.float64), C) * v).sum((0, 1))
         return out
 
+    def table_totals(self, mdp_idx: torch.Tensor, table_idx: torch.Tensor, tables: torch.Tensor,
+                     horizon: int) -> torch.Tensor | None:
+        """G of deterministic tables, ``D_0 . sum_{t<H} P_p^t r`` for pair ``i`` = (MDP ``mdp_idx[i]``,
+        table ``tables[table_idx[i]]`` (P, S) with actions in ``0..A-1``), (N,); or None where the
+        compiled loop is not available or a kernel leaves the stencil.
+
+        :meth:`discounted_sums` of ``self.select(mdp_idx)`` and the one-hot tables, without forming
+        them: :func:`rp_torchrl.game.native.table_sums` builds each block's weights from the per-type
+        stencils and the tables (the same values), and the start is summed as there (the same bits).
+        """
+        n = grid_side(self.num_cells)
+        if not self.is_stencil:
+            return None
+        C = self.num_cells
+        wx_types = stencil_weights(self.partner_kernel, n).permute(1, 0, 2)  # (K, 5, C)
+        agent = stencil_weights(self.agent_kernel, n)  # (5, A, C): P[a, y, y + o_j]
+        v = native.table_sums(wx_types, self.reward.to(torch.float64), agent, mdp_idx, table_idx, tables,
+                              horizon, n)
+        if v is None:
+            return None
+        return (_xyb(self.start[mdp_idx].to(torch.float64), C) * v.view(C, C, -1)).sum((0, 1))
+
     def _agent_stencil(self, pi: torch.Tensor) -> torch.Tensor:
         """y's kernel given x's cell, ``P_pi[(x, y), y'] = sum_a pi[(x, y), a] P[a, y, y']``, as stencil weights
         (5, x, y, b) for policies ``pi`` (b, S, A).

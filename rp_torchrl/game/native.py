@@ -3,10 +3,12 @@
 * ``stencil.c``: G of (type, table) pairs. A pair's G is 500 steps of two 5-point stencils (~6k
   multiply-adds a step). As torch ops a step is ten calls that each stream the whole batch through
   memory (about 1.5 G multiply-adds a second on one core, see docs/performance.md); ``torch.compile``
-  fused them to about twice that. The C loop keeps a block of 32 pairs in the core's cache for all 500
-  steps and runs the multiply-adds as 512-bit vector instructions: about four times the torch loop,
-  with the same bits (``stencil.c`` says why). Every G table and AdaptDQN's every-episode test phase
-  (over a million pairs) run through it.
+  fused them to about twice that. The C loop keeps a block of 16 pairs close to the core for all 500
+  steps, sums each state's terms in registers and runs the multiply-adds as the CPU's widest vector
+  instructions (256-bit AVX2 on the project's machine): about four times the torch loop, with the same
+  bits (``stencil.c`` says why). Every G table and AdaptDQN's every-episode test phase (over a million
+  pairs) run through it, as :func:`table_sums`: the blocks' weights are built in C from the tables, so
+  a pair costs no torch op of its own.
 * ``moves.c``: one step of :class:`~rp_torchrl.envs.GatheringEnv`, whose ~20 batched gathers and index
   operations cost more in torch's per-call overhead than in arithmetic at the batch sizes of the
   protocol; and :func:`partner_walker`, whole episodes of x for
@@ -25,7 +27,7 @@
 
 Nothing depends on them: where no compiler is found, the build fails, the tensors are not of the
 dtype or device the C code takes, or ``RP_TORCHRL_NATIVE=0`` is set, :func:`backward_sums`,
-:func:`gathering_step`, :func:`row_powers`, :func:`partner_walker`, :func:`greedy_tables` and
+:func:`table_sums`, :func:`gathering_step`, :func:`row_powers`, :func:`partner_walker`, :func:`greedy_tables` and
 :func:`regression_kernel` return None (:func:`policy_solve_` False) and the caller runs its torch ops (a
 warning says why once). The
 library is built once per source, compiler and CPU into ``$RP_TORCHRL_CACHE/native`` (default
@@ -157,6 +159,8 @@ def _load() -> ctypes.CDLL:
     lib.stencil_lanes.restype = ctypes.c_int
     lib.backward_sums.restype = ctypes.c_int
     lib.backward_sums.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 6
+    lib.table_sums.restype = ctypes.c_int
+    lib.table_sums.argtypes = [ctypes.c_int64] * 3 + [ctypes.c_int] * 3 + [ctypes.c_void_p] * 9
     lib.row_lanes.restype = ctypes.c_int
     lib.row_powers.restype = ctypes.c_int
     lib.row_powers.argtypes = [ctypes.c_int64] * 3 + [ctypes.c_int] * 4 + [ctypes.c_void_p] * 5
@@ -240,6 +244,35 @@ def backward_sums(r: torch.Tensor, wx: torch.Tensor, wy: torch.Tensor, steps: in
     if any(status):
         raise MemoryError("the compiled G loop could not allocate its scratch buffer")
     return V.movedim(0, 2).reshape(C, C, blocks * lanes)[..., :b]
+
+
+def table_sums(wx_types: torch.Tensor, r_types: torch.Tensor, agent: torch.Tensor, type_idx: torch.Tensor,
+               table_idx: torch.Tensor, tables: torch.Tensor, steps: int, n: int) -> torch.Tensor | None:
+    """:func:`backward_sums` for deterministic tables of y, with each block's weights built in C: ``V_T``
+    (C * C, N) of pair ``i`` = (type ``type_idx[i]``, table ``tables[table_idx[i]]``), or None where the
+    compiled loop is not available.
+
+    ``wx_types`` (K, 5, C) x's stencil weights per type, ``r_types`` (K, C * C) float64, ``agent``
+    (5, A, C) y's stencil weights per action; ``tables`` (P, S) integer actions in ``0..A-1`` (the caller
+    checks them: the loop reads ``agent`` at them). The weights are the ones
+    :meth:`~rp_torchrl.game.mdp.FactoredMDP.discounted_sums` forms from the one-hot tables, so the bits are
+    the same.
+    """
+    if not enabled() or tables.device.type != "cpu" or r_types.dtype != torch.float64:
+        return None
+    lib = library()
+    if lib is None:
+        return None
+    C, N, A = wx_types.shape[-1], len(type_idx), agent.shape[1]
+    arrays = [wx_types.to(torch.float64).contiguous(), r_types.contiguous(), agent.to(torch.float64).contiguous(),
+              type_idx.to(torch.int64).contiguous(), table_idx.to(torch.int64).contiguous(),
+              tables.to(torch.int64).contiguous(), *_neighbourhood(n)]
+    out = torch.empty(C * C, N, dtype=torch.float64)
+    pointers = [ctypes.c_void_p(t.data_ptr()) for t in (*arrays, out)]
+    status = on_threads(-(-N // lib.stencil_lanes()), lambda lo, hi: lib.table_sums(lo, hi, N, n, steps, A, *pointers))
+    if any(status):
+        raise MemoryError("the compiled G loop could not allocate its scratch buffers")
+    return out
 
 
 def row_powers(policy: torch.Tensor, k_in: torch.Tensor, start: int, steps: int, n: int) -> torch.Tensor | None:

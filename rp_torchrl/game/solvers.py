@@ -48,12 +48,19 @@ class BestResponse(NamedTuple):
     iterations: int
 
 
+def check_actions(table: torch.Tensor, num_actions: int) -> None:
+    """Refuse an action table (integer, any shape) with an entry outside ``0..num_actions-1``."""
+    if table.numel():
+        low, high = table.aminmax()
+        if low < 0 or high >= num_actions:
+            raise ValueError(f"policy actions must be in 0..{num_actions - 1}; got values in "
+                             f"{low.item()}..{high.item()}")
+
+
 def policy_probs(policy: torch.Tensor, num_actions: int, dtype=torch.float64) -> torch.Tensor:
     """A policy as probabilities (B, S, A): one-hot for an action table, checked otherwise."""
     if not torch.is_floating_point(policy):
-        if policy.numel() and (policy.min() < 0 or policy.max() >= num_actions):
-            raise ValueError(f"policy actions must be in 0..{num_actions - 1}; got values in "
-                             f"{policy.min().item()}..{policy.max().item()}")
+        check_actions(policy, num_actions)
         return torch.nn.functional.one_hot(policy.long(), num_actions).to(dtype)
     if policy.shape[-1] != num_actions:
         raise ValueError(f"a stochastic policy must have shape (..., S, {num_actions}); got {tuple(policy.shape)}")

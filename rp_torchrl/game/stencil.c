@@ -11,17 +11,48 @@
  * acc) leaves acc unchanged.
  *
  * Layout: LANES (type, table) pairs side by side, the lane innermost, so each term is a run of LANES
- * contiguous fused multiply-adds and a block's arrays (about 1.3 MB) stay in a core's L2 cache for all
- * steps. No threads here: the caller runs blocks on several threads (ctypes releases the GIL).
+ * contiguous fused multiply-adds. A state's terms are summed in registers and stored once, and a
+ * block's arrays (about 0.64 MB for 16 lanes) stay close to the core for all steps: 16 lanes ran
+ * about 15% faster than 32 (1.3 MB) on a Zen3 core with 512 KB of L2. No threads here: the caller
+ * runs blocks on several threads (ctypes releases the GIL).
  */
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 
-#define LANES 32
+#define LANES 16
 
 int stencil_lanes(void) { return LANES; }
+
+/* LANES outputs of up to five stencil terms, accumulated in registers in stencil order: the first term
+ * a product (or, with `add`, a fused multiply-add onto it), then one fused multiply-add a term. M is a
+ * compile-time count, so the lane loop vectorises with the sum held in a register. */
+#define TERMS(M)                                                                                         \
+    static inline void terms##M(const double *const *w, const double *const *v, const double *add,      \
+                                double *restrict out) {                                                  \
+        for (int l = 0; l < LANES; l++) {                                                                \
+            double acc = add ? fma(w[0][l], v[0][l], add[l]) : w[0][l] * v[0][l];                        \
+            for (int k = 1; k < M; k++) acc = fma(w[k][l], v[k][l], acc);                                \
+            out[l] = acc;                                                                                \
+        }                                                                                                \
+    }
+TERMS(1)
+TERMS(2)
+TERMS(3)
+TERMS(4)
+TERMS(5)
+
+static inline void terms(int m, const double *const *w, const double *const *v, const double *add,
+                         double *restrict out) {
+    switch (m) {
+        case 5: terms5(w, v, add, out); break;
+        case 4: terms4(w, v, add, out); break;
+        case 3: terms3(w, v, add, out); break;
+        case 2: terms2(w, v, add, out); break;
+        default: terms1(w, v, add, out);
+    }
+}
 
 /* One block: wx (5, C, LANES), wy (5, C, C, LANES), r and v (C, C, LANES); u is scratch (C, C, LANES). */
 static void block_sums(int n, int steps, const double *wx, const double *wy, const double *r,
@@ -30,29 +61,32 @@ static void block_sums(int n, int steps, const double *wx, const double *wy, con
     memcpy(v, r, sizeof(double) * C * row);
     for (int t = 0; t < steps - 1; t++) {
         for (int x = 0; x < C; x++) {  /* x's move */
-            double *restrict ux = u + x * row;
-            const double *w0 = wx + x * LANES, *vx = v + x * row;
-            for (int y = 0; y < C; y++)
-                for (int l = 0; l < LANES; l++) ux[y * LANES + l] = w0[l] * vx[y * LANES + l];
-            for (int j = 1; j < 5; j++) {
-                if (!valid[j * C + x]) continue;
-                const double *wj = wx + (j * C + x) * LANES, *vj = v + (x + off[j]) * row;
-                for (int y = 0; y < C; y++)
-                    for (int l = 0; l < LANES; l++)
-                        ux[y * LANES + l] = fma(wj[l], vj[y * LANES + l], ux[y * LANES + l]);
+            const double *w[5], *vj[5];
+            int m = 0;
+            for (int j = 0; j < 5; j++)
+                if (j == 0 || valid[j * C + x]) {
+                    w[m] = wx + (j * C + x) * LANES;
+                    vj[m++] = v + (x + off[j]) * row;
+                }
+            double *ux = u + x * row;
+            for (int y = 0; y < C; y++) {
+                const double *at[5] = {vj[0] + y * LANES, vj[m > 1 ? 1 : 0] + y * LANES,
+                                       vj[m > 2 ? 2 : 0] + y * LANES, vj[m > 3 ? 3 : 0] + y * LANES,
+                                       vj[m > 4 ? 4 : 0] + y * LANES};
+                terms(m, w, at, NULL, ux + y * LANES);
             }
         }
         for (int x = 0; x < C; x++) {  /* y's move given x's cell, then + r */
             for (int y = 0; y < C; y++) {
                 const int i = x * row + y * LANES;
-                double *restrict vi = v + i;
-                const double *ui = u + i, *ri = r + i, *w0 = wy + i;
-                for (int l = 0; l < LANES; l++) vi[l] = fma(w0[l], ui[l], ri[l]);
-                for (int j = 1; j < 5; j++) {
-                    if (!valid[j * C + y]) continue;
-                    const double *wj = wy + (size_t)j * C * row + i, *uj = ui + off[j] * LANES;
-                    for (int l = 0; l < LANES; l++) vi[l] = fma(wj[l], uj[l], vi[l]);
-                }
+                const double *w[5], *at[5];
+                int m = 0;
+                for (int j = 0; j < 5; j++)
+                    if (j == 0 || valid[j * C + y]) {
+                        w[m] = wy + (size_t)j * C * row + i;
+                        at[m++] = u + i + off[j] * LANES;
+                    }
+                terms(m, w, at, r + i, v + i);
             }
         }
     }
@@ -69,6 +103,56 @@ int backward_sums(int64_t first, int64_t last, int n, int steps, const double *w
     for (int64_t b = first; b < last; b++)
         block_sums(n, steps, wx + b * 5 * C * LANES, wy + b * 5 * cells, r + b * cells, v + b * cells, u, off,
                    valid);
+    free(u);
+    return 0;
+}
+
+/* G's recursion for deterministic tables of y, the blocks' weights built here from per-type arrays: what
+ * FactoredMDP.table_totals hands to backward_sums after forming them as torch tensors (the same values,
+ * copied, so the same bits), without the (5, C, C, pairs) weights of every pair in memory at once.
+ *
+ * Pairs [first * LANES, last * LANES) of N: pair i is type type_idx[i] with table tables[table_idx[i]]
+ * (P, S) int64, actions in [0, A) (checked by the caller). wx_types (K, 5, C): x's stencil weights per
+ * type; r_types (K, C * C); agent (5, A, C): y's stencil weights per action, agent[j, a, y] =
+ * P[a, y, y + o_j]. out (C * C, N): V at every joint state, pairs innermost. Returns 0, or -1 if scratch
+ * could not be allocated. */
+int table_sums(int64_t first, int64_t last, int64_t N, int n, int steps, int A, const double *wx_types,
+               const double *r_types, const double *agent, const int64_t *type_idx, const int64_t *table_idx,
+               const int64_t *tables, const int64_t *off, const uint8_t *valid, double *out) {
+    const int64_t C = n * n, S = C * C, cells = S * LANES;
+    double *wx = malloc(sizeof(double) * 5 * C * LANES), *wy = malloc(sizeof(double) * 5 * cells),
+           *r = malloc(sizeof(double) * cells), *v = malloc(sizeof(double) * cells),
+           *u = malloc(sizeof(double) * cells);
+    if (wx == NULL || wy == NULL || r == NULL || v == NULL || u == NULL) {
+        free(wx);
+        free(wy);
+        free(r);
+        free(v);
+        free(u);
+        return -1;
+    }
+    for (int64_t b = first; b < last; b++) {
+        const int64_t i0 = b * LANES;
+        for (int l = 0; l < LANES; l++) {  /* lane l: pair i0 + l, or a padding lane of zeros */
+            const int64_t i = i0 + l;
+            const int live = i < N;
+            const double *wx_k = live ? wx_types + type_idx[i] * 5 * C : NULL, *r_k = live ? r_types + type_idx[i] * S : NULL;
+            const int64_t *table = live ? tables + table_idx[i] * S : NULL;
+            for (int64_t c = 0; c < 5 * C; c++) wx[c * LANES + l] = live ? wx_k[c] : 0.0;
+            for (int64_t s = 0; s < S; s++) {
+                r[s * LANES + l] = live ? r_k[s] : 0.0;
+                const int64_t y = s % C, a = live ? table[s] : 0;
+                for (int j = 0; j < 5; j++) wy[(j * S + s) * LANES + l] = live ? agent[(j * A + a) * C + y] : 0.0;
+            }
+        }
+        block_sums(n, steps, wx, wy, r, v, u, off, valid);
+        for (int64_t s = 0; s < S; s++)
+            for (int l = 0; l < LANES && i0 + l < N; l++) out[s * N + i0 + l] = v[s * LANES + l];
+    }
+    free(wx);
+    free(wy);
+    free(r);
+    free(v);
     free(u);
     return 0;
 }

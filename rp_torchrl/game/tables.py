@@ -37,7 +37,8 @@ import torch
 
 from ..files import atomic_write
 from .mdp import NATIVE_CHUNK, FactoredMDP, gathering_mdp
-from .solvers import TIE_TOL, BestResponse, best_response, episode_return, first_argmin, policy_probs
+from .solvers import (TIE_TOL, BestResponse, best_response, check_actions, episode_return, first_argmin,
+                      policy_probs)
 from .spec import GameSpec, check_theta
 
 log = logging.getLogger(__name__)
@@ -154,17 +155,21 @@ def pair_returns(mdps: FactoredMDP, mdp_idx: torch.Tensor, table_idx: torch.Tens
                  horizon: int, *, rows: int = NATIVE_CHUNK, on_rows: Callable[[int], None] | None = None
                  ) -> torch.Tensor:
     """``G[i]`` of the deterministic table ``tables[table_idx[i]]`` (P, S) in the MDP ``mdps[mdp_idx[i]]``,
-    (N,) float64: the exact H-step propagation (:func:`~rp_torchrl.game.solvers.episode_return`), ``rows``
-    pairs at a time; ``on_rows(done)`` after each block.
+    (N,) float64: the exact H-step propagation, ``rows`` pairs at a time; ``on_rows(done)`` after each
+    block. The compiled loop (:meth:`~rp_torchrl.game.mdp.FactoredMDP.table_totals`) where it is
+    available, else :func:`~rp_torchrl.game.solvers.episode_return` on the one-hot tables: the same bits.
 
     Every G of a deterministic table in the project comes from here (the G tables, the protocol's
     evaluator). Each pair's arithmetic is its own (the pairs are the stencil loop's innermost axis), so
     a pair's G has the same bits whatever else shares its block or how the pairs are chunked.
     """
     out = torch.empty(len(mdp_idx), dtype=torch.float64, device=tables.device)
+    check_actions(tables, mdps.num_actions)  # the compiled loop reads y's kernel at them
     for lo in range(0, len(mdp_idx), rows):
         hi = min(lo + rows, len(mdp_idx))
-        out[lo:hi] = episode_return(mdps.select(mdp_idx[lo:hi]), tables[table_idx[lo:hi]], horizon)
+        compiled = mdps.table_totals(mdp_idx[lo:hi], table_idx[lo:hi], tables, horizon)
+        out[lo:hi] = compiled if compiled is not None else episode_return(
+            mdps.select(mdp_idx[lo:hi]), tables[table_idx[lo:hi]], horizon)
         if on_rows is not None:
             on_rows(hi)
     return out
