@@ -148,6 +148,32 @@ def test_switched_off_or_off_the_cpu_it_declines(monkeypatch):
                                  env._slot, env._x_offset, env._y_offset, env._s, env._x_base, 25, env._t, 500) is None
 
 
+def test_a_tensor_outside_cpu_memory_sends_every_loop_to_its_torch_ops():
+    """The C loops read raw pointers: one input on another device (a CUDA run's; here the meta device, which
+    holds no data) must make the entry decline before any pointer is taken, whichever input it is."""
+    if native.library() is None:
+        pytest.skip("the compiled loops cannot be built here")
+    meta = lambda t: t.to("meta")  # noqa: E731
+    r, w = torch.zeros(25, 25, 3, dtype=torch.float64), torch.zeros(5, 25, 25, 3, dtype=torch.float64)
+    for i in range(3):
+        args = [r, w[:, :, :1], w]
+        args[i] = meta(args[i])
+        assert native.backward_sums(*args, 10, 5) is None
+    table_args = [torch.zeros(3, 5, 25, dtype=torch.float64), torch.zeros(3, 625, dtype=torch.float64),
+                  torch.zeros(5, 5, 25, dtype=torch.float64), torch.zeros(2, dtype=torch.long),
+                  torch.zeros(2, dtype=torch.long), torch.zeros(2, 625, dtype=torch.long)]
+    for i in range(len(table_args)):
+        args = list(table_args)
+        args[i] = meta(args[i])
+        assert native.table_sums(*args, 10, 5) is None
+    policy, k_in = torch.full((3, 25, 5), 0.2, dtype=torch.float64), torch.zeros(5, 5, 25, dtype=torch.float64)
+    assert native.row_powers(meta(policy), k_in, 0, 10, 5) is None
+    assert native.row_powers(policy, meta(k_in), 0, 10, 5) is None
+    P_by_cell, B = torch.zeros(25, 25, 5, dtype=torch.float64), torch.zeros(25, 2, 3, dtype=torch.float64)
+    for args in ((meta(policy), P_by_cell, B), (policy, meta(P_by_cell), B), (policy, P_by_cell, meta(B))):
+        assert native.policy_solve_(args[0], args[1], 0.99, args[2], 5) is False
+
+
 def test_a_damaged_library_file_is_built_again(tmp_path):
     """A file that is not a library where the built one should be (a disk fault, another tool's crash):
     the next process builds it again and G comes out right. (In subprocesses: a process that has the

@@ -86,6 +86,14 @@ class Figure:
         return {**asdict(self), "ratio": self.ratio, "met": self.met}
 
 
+def clock() -> float:
+    """``time.perf_counter()`` once the GPU's queued work is done: a CUDA call returns before its kernels
+    run, so a clock read without waiting would leave them out of the figure."""
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
+    return time.perf_counter()
+
+
 def timed(fn: Callable[[], Any], repeat: int = 1, warmup: int = 0) -> tuple[float, Any]:
     """Best wall time of ``repeat`` calls of ``fn`` after ``warmup`` untimed ones, and the last result.
 
@@ -96,9 +104,9 @@ def timed(fn: Callable[[], Any], repeat: int = 1, warmup: int = 0) -> tuple[floa
         result = fn()
     best = float("inf")
     for _ in range(max(1, repeat)):
-        start = time.perf_counter()
+        start = clock()
         result = fn()
-        best = min(best, time.perf_counter() - start)
+        best = min(best, clock() - start)
     return best, result
 
 

@@ -18,7 +18,6 @@ Figures:
 
 from __future__ import annotations
 
-import time
 
 import torch
 from torch import nn
@@ -27,7 +26,7 @@ from ..game import native
 from ..game.spec import GameSpec, theta_grid
 from ..policies.dqn import TIE_TOL, AdaptDQNPolicy, make_q_network
 from ..training import AdaptDQNTrainer, RegressionStep, make_adam
-from .core import BenchContext, Figure, timed
+from .core import BenchContext, Figure, clock, timed
 
 TARGET_TRAINING_S = 120.0  # the budget a default paper-mode training is held to on this machine
 
@@ -141,8 +140,8 @@ def _training_figure(ctx: BenchContext, spec: GameSpec, new_update_s: float, ref
     frames = probe.frames_per_batch
     stamps: list[float] = []
     trainer = AdaptDQNTrainer(spec=spec, total_frames=measured * frames, device=ctx.device, seed=0,
-                              progress=lambda done, total: stamps.append(time.perf_counter()))
-    start = time.perf_counter()
+                              progress=lambda done, total: stamps.append(clock()))
+    start = clock()
     trainer.train()
     per_batch = (stamps[-1] - stamps[0]) / (measured - 1)  # batches 2..N: collection and updates
     setup = max(0.0, stamps[0] - start - per_batch)  # env, collector and Q* (from the cache) once

@@ -18,7 +18,6 @@ the CPU with one torch thread whatever ``--threads`` says, as the project's runs
 
 from __future__ import annotations
 
-import time
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -31,7 +30,7 @@ from ..game.kernels import single_agent_kernel
 from ..game.spec import NUM_ACTIONS
 from ..inference import MCEIRLInference
 from ..policies import PoolPolicy
-from .core import BenchContext, Figure
+from .core import BenchContext, Figure, clock
 
 TYPES_STEP, RUNS, EPISODES = 0.1, 10, 1000  # the paper's protocol
 BATCH = 4096
@@ -133,9 +132,9 @@ def _best_interleaved(fns: dict[str, callable], repeat: int) -> dict[str, float]
     best = {name: float("inf") for name in fns}
     for _ in range(repeat):
         for name, fn in fns.items():
-            start = time.perf_counter()
+            start = clock()
             fn()
-            best[name] = min(best[name], time.perf_counter() - start)
+            best[name] = min(best[name], clock() - start)
     return best
 
 
@@ -236,9 +235,9 @@ def _pipeline_rate(spec: GameSpec, batch: int, episodes: int, device, policy: Po
     end_episode = inference.end_episode
 
     def timed_end_episode(state, mask):  # instrument the per-episode update (bench only)
-        start = time.perf_counter()
+        start = clock()
         out = end_episode(state, mask)
-        spent[0] += time.perf_counter() - start
+        spent[0] += clock() - start
         return out
 
     inference.end_episode = timed_end_episode
@@ -247,9 +246,9 @@ def _pipeline_rate(spec: GameSpec, batch: int, episodes: int, device, policy: Po
     for _ in range(repeat):
         run = _step_loop(env, episodes * spec.horizon, policy=policy)  # from a reset: whole episodes
         spent[0] = 0.0
-        start = time.perf_counter()
+        start = clock()
         run()
-        wall = time.perf_counter() - start
+        wall = clock() - start
         if batch * episodes * spec.horizon / wall > best_rate:
             best_rate, best_share = batch * episodes * spec.horizon / wall, spent[0] / wall
     return best_rate, best_share

@@ -13,7 +13,6 @@ process:
 
 from __future__ import annotations
 
-import time
 
 import torch
 
@@ -22,7 +21,7 @@ from ..game.sampling import PartnerSampler
 from ..inference import BayesInference, MCEIRLInference
 from ..inference.reference import reference_bayes_step, reference_mce_step, reference_pass
 from ..inference.run import inference_pass, streamed_episodes
-from .core import BenchContext, Figure, timed
+from .core import BenchContext, Figure, clock, timed
 
 TYPES_STEP, RUNS, EPISODES = 0.1, 10, 1000  # the paper's protocol
 TARGET_S = 180.0
@@ -54,16 +53,16 @@ def figures(ctx: BenchContext) -> list[Figure]:
 
     # the pass on those episodes, one a draw (at this N a block holds three at most, and one costs as
     # much per episode): draw(e, .) is called once episodes 1..e are done, which times each in one run
-    fast_to, t0 = {}, time.perf_counter()
+    fast_to, t0 = {}, clock()
 
     def draw(e: int, n: int):
-        fast_to[e] = time.perf_counter() - t0
+        fast_to[e] = clock() - t0
         return x_cells[:, e:e + n], x_actions[:, e:e + n]
 
     fast = inference_pass(modules, rows=N, episodes=e_b, draw=draw, per_draw=1, device=device)
-    fast_to[e_b] = time.perf_counter() - t0
-    ref_to, t0 = {}, time.perf_counter()
-    ref = reference_pass(modules, x_cells, x_actions, on_episode=lambda e: ref_to.update({e: time.perf_counter() - t0}))
+    fast_to[e_b] = clock() - t0
+    ref_to, t0 = {}, clock()
+    ref = reference_pass(modules, x_cells, x_actions, on_episode=lambda e: ref_to.update({e: clock() - t0}))
     gap = max((fast[k] - ref[k]).abs().max().item() for k in modules)
     out = [Figure(section="inference", name=f"pass MCE-IRL + Bayes, {N} x {EPISODES} episodes",
                   value=_extrapolate(fast_to, e_a, e_b) + sampling, unit="s",

@@ -30,25 +30,26 @@ SECTION = "protocol"
 EPISODES = 1000
 
 
-def _network(spec: GameSpec) -> tuple[AdaptDQNPolicy, str]:
+def _network(spec: GameSpec, device: torch.device) -> tuple[AdaptDQNPolicy, str]:
     path = os.environ.get("RP_TORCHRL_BENCH_CHECKPOINT")
     if path:
-        return AdaptDQNPolicy.from_checkpoint(path, spec), f"network of {path}"
+        return AdaptDQNPolicy.from_checkpoint(path, spec, device=device), f"network of {path}"
     torch.manual_seed(0)
-    return AdaptDQNPolicy(make_q_network(spec), spec), ("untrained network (its table hardly depends on theta: "
-                                                         "a best case; RP_TORCHRL_BENCH_CHECKPOINT for a trained one)")
+    untrained = ("untrained network (its table hardly depends on theta: a best case; RP_TORCHRL_BENCH_CHECKPOINT "
+                 "for a trained one)")
+    return AdaptDQNPolicy(make_q_network(spec).to(device), spec), untrained
 
 
 def figures(ctx: BenchContext) -> list[Figure]:
-    spec = GameSpec()
-    types = theta_grid(0.1)
+    spec, device = GameSpec(), ctx.device
+    types = theta_grid(0.1, device=device)
     runs = 2 if ctx.quick else 10
     episodes = 3 if ctx.quick else 12
     theta_true = types.repeat_interleave(runs, 0)
-    type_idx = torch.arange(len(types)).repeat_interleave(runs)
-    estimates = simulate_inference({"mce": MCEIRLInference(spec)}, theta_true, episodes, spec,
-                                   generator=torch.Generator().manual_seed(0))["mce"]  # (N, E + 1, 2)
-    policy, which = _network(spec)
+    type_idx = torch.arange(len(types), device=device).repeat_interleave(runs)
+    estimates = simulate_inference({"mce": MCEIRLInference(spec).to(device)}, theta_true, episodes, spec,
+                                   generator=torch.Generator(device=device).manual_seed(0))["mce"]  # (N, E + 1, 2)
+    policy, which = _network(spec, device)
     mdps = gathering_mdp(types, spec)
     N = len(type_idx)
 
@@ -62,8 +63,8 @@ def figures(ctx: BenchContext) -> list[Figure]:
         out, last = [], None
         for e in range(episodes):
             tables = policy.action_table(estimates[:rows, e])
-            changed = torch.ones(rows, dtype=torch.bool) if last is None else (tables != last).any(-1)
-            G = out[-1].clone() if out else torch.empty(rows, dtype=torch.float64)
+            changed = torch.ones(rows, dtype=torch.bool, device=device) if last is None else (tables != last).any(-1)
+            G = out[-1].clone() if out else torch.empty(rows, dtype=torch.float64, device=device)
             idx = changed.nonzero()[:, 0]
             sub = mdps.select(type_idx[idx])
             G[idx] = sub.episode_totals_reference(policy_probs(tables[idx], sub.num_actions), spec.horizon)

@@ -45,20 +45,21 @@ PAPER = ("eval=paper",)
 QUICK = ("eval=quick", "algo.train.total_frames=256000")  # total_frames: read by adaptdqn only
 
 
-def _overrides(part: tuple[str, ...], quick: bool) -> list[str]:
+def _overrides(part: tuple[str, ...], quick: bool, device: str = "cpu") -> list[str]:
     extra = list(QUICK if quick else PAPER)
     if not any(o.startswith("algo=adaptdqn") for o in part):
         extra = [o for o in extra if not o.startswith("algo.train.")]
-    return [*part, *extra, "progress=false", "logger=none"]
+    return [*part, *extra, f"device={device}", "progress=false", "logger=none"]
 
 
-def run_sweep(out: Path, cache: Path, quick: bool = False) -> list[dict]:
-    """Run every part of :data:`SWEEP` into ``out`` with the table cache ``cache``; the timings per part."""
+def run_sweep(out: Path, cache: Path, quick: bool = False, device: str = "cpu") -> list[dict]:
+    """Run every part of :data:`SWEEP` into ``out`` with the table cache ``cache``, on ``device`` (the bench's
+    ``--device``); the timings per part."""
     env = {**os.environ, "RP_TORCHRL_CACHE": str(cache), "PYTHONUNBUFFERED": "1"}
     parts = []
     for name, folder, part in SWEEP:
         command = [sys.executable, str(REPO / "train.py"),
-                   *(o.format(out=out) for o in _overrides(part, quick))]
+                   *(o.format(out=out) for o in _overrides(part, quick, device))]
         start = time.perf_counter()
         done = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True)
         seconds = time.perf_counter() - start
@@ -81,7 +82,7 @@ def figures(ctx: BenchContext) -> list[Figure]:
     with tempfile.TemporaryDirectory(prefix="rp_sweep_") as tmp:
         root = Path(keep) if keep else Path(tmp)
         out, cache = root / "outputs", root / f"cache-{time.strftime('%Y%m%d-%H%M%S')}"
-        parts = run_sweep(out, cache, quick=ctx.quick)
+        parts = run_sweep(out, cache, quick=ctx.quick, device=ctx.device.type)
         start = time.perf_counter()
         subprocess.run([sys.executable, "-m", "rp_torchrl.report", str(out), "--out", str(out / "report")],
                        cwd=REPO, check=True, capture_output=True)

@@ -205,6 +205,12 @@ def on_threads(count: int, run: Callable[[int, int], int]) -> list[int]:
         return list(pool.map(lambda i: run(bounds[i], bounds[i + 1]), range(threads)))
 
 
+def _on_cpu(*tensors: torch.Tensor) -> bool:
+    """Whether every tensor lives in CPU memory: the C loops read them through raw pointers, so one tensor
+    elsewhere (a CUDA address) must send the caller to its torch ops, not into the loop."""
+    return all(t.device.type == "cpu" for t in tensors)
+
+
 @functools.lru_cache(maxsize=8)
 def _neighbourhood(n: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The stencil offsets (5,) int64 and ``valid[j, c]`` (5, C) uint8, as the C loop reads them
@@ -221,7 +227,7 @@ def backward_sums(r: torch.Tensor, wx: torch.Tensor, wy: torch.Tensor, steps: in
     :meth:`~rp_torchrl.game.mdp.FactoredMDP.discounted_sums`, pairs innermost. Blocks of pairs run on
     torch's thread count.
     """
-    if not enabled() or r.device.type != "cpu" or r.dtype != torch.float64:
+    if not enabled() or not _on_cpu(r, wx, wy) or r.dtype != torch.float64:
         return None
     lib = library()
     if lib is None:
@@ -258,7 +264,8 @@ def table_sums(wx_types: torch.Tensor, r_types: torch.Tensor, agent: torch.Tenso
     :meth:`~rp_torchrl.game.mdp.FactoredMDP.discounted_sums` forms from the one-hot tables, so the bits are
     the same.
     """
-    if not enabled() or tables.device.type != "cpu" or r_types.dtype != torch.float64:
+    if (not enabled() or not _on_cpu(wx_types, r_types, agent, type_idx, table_idx, tables)
+            or r_types.dtype != torch.float64):
         return None
     lib = library()
     if lib is None:
@@ -281,7 +288,7 @@ def row_powers(policy: torch.Tensor, k_in: torch.Tensor, start: int, steps: int,
     (``stencil.c``), or None where the compiled loop is not available (the caller then runs its torch ops,
     which give the same bits). Blocks of rows run on torch's thread count.
     """
-    if not enabled() or policy.device.type != "cpu" or policy.dtype != torch.float64:
+    if not enabled() or not _on_cpu(policy, k_in) or policy.dtype != torch.float64:
         return None
     lib = library()
     if lib is None:
@@ -305,7 +312,7 @@ def policy_solve_(policy: torch.Tensor, P_by_cell: torch.Tensor, gamma: float, B
     :func:`~rp_torchrl.game.soft_bellman.solve_policy_system_` computes as torch ops, with the same bits.
     False (nothing done) where the compiled loop is not available: not float64 on the CPU. Chunks of the
     batch run on torch's thread count."""
-    if (not enabled() or B.device.type != "cpu"
+    if (not enabled() or not _on_cpu(policy, P_by_cell, B)
             or any(t.dtype != torch.float64 for t in (policy, P_by_cell, B)) or not B.is_contiguous()):
         return False
     lib = library()
@@ -344,6 +351,8 @@ def partner_walker(moves) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor,
 
     def walk(offset: torch.Tensor, uniforms: torch.Tensor, x_cells: torch.Tensor, x_actions: torch.Tensor,
              t0: int = 0) -> None:
+        if not _on_cpu(offset, uniforms, x_cells, x_actions):
+            raise ValueError("partner walker: the offsets, uniforms and outputs must be CPU tensors")
         u = (uniforms[None] if uniforms.ndim == 2 else uniforms).to(torch.float64).contiguous()  # (G, steps, R)
         G, steps, R = u.shape
         N, T = G * R, x_cells.shape[-1]
@@ -393,7 +402,9 @@ def gathering_step(u: torch.Tensor, action: torch.Tensor, y_moves, x_moves, rewa
     reward table other than float32, cell or label tables wider than uint8 (grids over 255 cells).
     Raises IndexError for an action outside 0..4, as the torch ops' gather does.
     """
-    if (not enabled() or u.device.type != "cpu" or reward_flat.dtype != torch.float32 or t.dtype != torch.long
+    if (not enabled() or not _on_cpu(u, action, reward_flat, slot, x_offset, y_offset, s, x_base, t)
+            or y_moves.device.type != "cpu" or x_moves.device.type != "cpu"
+            or reward_flat.dtype != torch.float32 or t.dtype != torch.long
             or not t.is_contiguous()
             or any(m.table(name).dtype != torch.uint8 for m, name in
                    ((y_moves, "cell"), (x_moves, "cell"), (x_moves, "label")))):
@@ -503,6 +514,8 @@ class RegressionKernel:
         gradients are this kernel's buffers, overwritten by the next call."""
         if not self.bound():
             raise RuntimeError("the network's parameters were replaced; make a new RegressionKernel")
+        if not _on_cpu(cells, theta, target):
+            raise ValueError("the compiled regression step takes CPU tensors only")
         cells, theta, target = cells.contiguous(), theta.contiguous(), target.contiguous()
         g = self.grads
         status = self._lib.regression_gradients(

@@ -325,7 +325,7 @@ def expected_feature_counts_banded(policy: torch.Tensor, P: torch.Tensor, phi: t
     ``R = phi theta`` (the soft Bellman envelope theorem). Shapes: policy (..., C, A), P (A, C, C),
     phi (C, F) -> (..., F), (..., C, F).
     """
-    P = P.to(torch.float64)
+    P = P.to(device=policy.device, dtype=torch.float64)
     bandwidth = kernel_bandwidth(P) if bandwidth is None else int(bandwidth)
     batch, C, F = policy.shape[:-2], P.shape[1], phi.shape[-1]
     n = grid_side(C)

@@ -95,13 +95,15 @@ def streamed_episodes(sampler: PartnerSampler, type_idx: torch.Tensor, *, type_k
     if type_idx.shape[0] != K * R:
         raise ValueError(f"streamed_episodes needs {R} rows per type for {K} types; got {type_idx.shape[0]} rows")
     device = type_idx.device
-    generators = stream_generators(seed, type_keys.tolist(), device)
+    # the streams draw on the CPU whatever the device: a CUDA generator's draws depend on how many are asked
+    # for at once (so on the shard and the draw size), a CPU one's only on their order
+    generators = stream_generators(seed, type_keys.tolist())
     dtype = torch.uint8 if sampler.spec.num_cells <= 256 else torch.long
 
     def draw(e: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
         # Sampled row (k * n + j) * R + r is episode e + j of run r of type k: type k's stream writes its
         # episodes' (T, R) blocks in order, in place, and the sampler reads them as groups of R rows.
-        uniforms = fill_from_streams(generators, torch.empty(K, n, T, R, dtype=torch.float64, device=device))
+        uniforms = fill_from_streams(generators, torch.empty(K, n, T, R, dtype=torch.float64)).to(device)
         if schedule is None:
             rows = torch.arange(K, device=device).repeat_interleave(n * R)  # the type of each sampled row
             types = type_idx[rows * R]

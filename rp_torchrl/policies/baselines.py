@@ -44,7 +44,8 @@ class BestResponsePolicy(TypeConditionedPolicy):
         self.max_cached = max_cached
 
     def action_table(self, theta):
-        theta = check_theta(theta).to(torch.float64).reshape(-1, 2).cpu()
+        device = theta.device if isinstance(theta, torch.Tensor) else torch.device("cpu")
+        theta = check_theta(theta).to(torch.float64).reshape(-1, 2).cpu()  # solved and cached on the CPU
         keys = [row.numpy().tobytes() for row in theta]
         missing = [i for i, k in enumerate(keys) if k not in self._tables]
         if missing:
@@ -53,7 +54,7 @@ class BestResponsePolicy(TypeConditionedPolicy):
                 self._tables.clear()
             for i, table in zip(missing, solved):
                 self._tables[keys[i]] = table
-        return torch.stack([self._tables[k] for k in keys])
+        return torch.stack([self._tables[k] for k in keys]).to(device)  # on the caller's device
 
 
 @dataclass
