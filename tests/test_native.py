@@ -77,6 +77,18 @@ def test_the_compiled_table_loop_gives_the_one_hot_loops_bits(monkeypatch, pairs
     torch.testing.assert_close(fast, expected, rtol=0, atol=1e-10)
 
 
+def test_an_index_the_compiled_loop_cannot_read_goes_to_torchs_indexing(pairs):
+    """The loop reads rows by raw offsets: an MDP or table index outside its range never reaches it, and
+    torch's indexing does what it always did (an error past the end, a negative index from the end)."""
+    spec, mdps, tables = pairs
+    for mdp_idx, table_idx in (([37], [0]), ([0], [37])):
+        assert mdps.table_totals(torch.tensor(mdp_idx), torch.tensor(table_idx), tables, spec.horizon) is None
+        with pytest.raises(IndexError):
+            pair_returns(mdps, torch.tensor(mdp_idx), torch.tensor(table_idx), tables, spec.horizon)
+    from_end = pair_returns(mdps, torch.tensor([-1]), torch.tensor([-2]), tables, spec.horizon)
+    assert torch.equal(from_end, pair_returns(mdps, torch.tensor([36]), torch.tensor([35]), tables, spec.horizon))
+
+
 def test_a_table_with_an_action_outside_the_game_is_refused_before_the_compiled_loop(pairs):
     spec, mdps, tables = pairs
     for bad in (-1, 5):

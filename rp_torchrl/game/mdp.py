@@ -272,16 +272,15 @@ class FactoredMDP(TabularMDP):
                      horizon: int) -> torch.Tensor | None:
         """G of deterministic tables, ``D_0 . sum_{t<H} P_p^t r`` for pair ``i`` = (MDP ``mdp_idx[i]``,
         table ``tables[table_idx[i]]`` (P, S) with actions in ``0..A-1``), (N,); or None where the
-        compiled loop is not available or a kernel leaves the stencil.
+        compiled loop is not available, a kernel leaves the stencil or an index is outside its range.
 
         :meth:`discounted_sums` of ``self.select(mdp_idx)`` and the one-hot tables, without forming
         them: :func:`rp_torchrl.game.native.table_sums` builds each block's weights from the per-type
         stencils and the tables (the same values), and the start is summed as there (the same bits).
         """
-        n = grid_side(self.num_cells)
-        if not self.is_stencil:
-            return None
-        C = self.num_cells
+        n, C = grid_side(self.num_cells), self.num_cells
+        if not self.is_stencil or not (_in_range(mdp_idx, self.batch_size) and _in_range(table_idx, len(tables))):
+            return None  # an index the loop cannot read: torch's indexing decides (it wraps or raises)
         wx_types = stencil_weights(self.partner_kernel, n).permute(1, 0, 2)  # (K, 5, C)
         agent = stencil_weights(self.agent_kernel, n)  # (5, A, C): P[a, y, y + o_j]
         v = native.table_sums(wx_types, self.reward.to(torch.float64), agent, mdp_idx, table_idx, tables,
@@ -384,6 +383,11 @@ class FactoredMDP(TabularMDP):
         P_ya = self.agent_kernel.permute(1, 0, 2).reshape(C * A_, C)
         e = (weighted @ P_ya).reshape(B, C, C)
         return (self.partner_kernel.transpose(-1, -2) @ e).reshape(B, C * C)
+
+
+def _in_range(index: torch.Tensor, size: int) -> bool:
+    """Whether every entry of ``index`` lies in ``0..size-1``."""
+    return not index.numel() or bool((index.min() >= 0) & (index.max() < size))
 
 
 # ---------------------------------------------------------------- 5-point stencils

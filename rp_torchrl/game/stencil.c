@@ -70,9 +70,8 @@ static void block_sums(int n, int steps, const double *wx, const double *wy, con
                 }
             double *ux = u + x * row;
             for (int y = 0; y < C; y++) {
-                const double *at[5] = {vj[0] + y * LANES, vj[m > 1 ? 1 : 0] + y * LANES,
-                                       vj[m > 2 ? 2 : 0] + y * LANES, vj[m > 3 ? 3 : 0] + y * LANES,
-                                       vj[m > 4 ? 4 : 0] + y * LANES};
+                const double *at[5];
+                for (int k = 0; k < m; k++) at[k] = vj[k] + y * LANES;
                 terms(m, w, at, NULL, ux + y * LANES);
             }
         }
@@ -107,9 +106,10 @@ int backward_sums(int64_t first, int64_t last, int n, int steps, const double *w
     return 0;
 }
 
-/* G's recursion for deterministic tables of y, the blocks' weights built here from per-type arrays: what
- * FactoredMDP.table_totals hands to backward_sums after forming them as torch tensors (the same values,
- * copied, so the same bits), without the (5, C, C, pairs) weights of every pair in memory at once.
+/* G's recursion for deterministic tables of y (FactoredMDP.table_totals), each block's weights built here
+ * from per-type arrays and the tables: the values FactoredMDP.discounted_sums forms as torch tensors from
+ * one-hot tables for backward_sums, copied, so the same bits, without the (5, C, C, pairs) weights of every
+ * pair in memory at once.
  *
  * Pairs [first * LANES, last * LANES) of N: pair i is type type_idx[i] with table tables[table_idx[i]]
  * (P, S) int64, actions in [0, A) (checked by the caller). wx_types (K, 5, C): x's stencil weights per
@@ -136,7 +136,8 @@ int table_sums(int64_t first, int64_t last, int64_t N, int n, int steps, int A, 
         for (int l = 0; l < LANES; l++) {  /* lane l: pair i0 + l, or a padding lane of zeros */
             const int64_t i = i0 + l;
             const int live = i < N;
-            const double *wx_k = live ? wx_types + type_idx[i] * 5 * C : NULL, *r_k = live ? r_types + type_idx[i] * S : NULL;
+            const double *wx_k = live ? wx_types + type_idx[i] * 5 * C : NULL;
+            const double *r_k = live ? r_types + type_idx[i] * S : NULL;
             const int64_t *table = live ? tables + table_idx[i] * S : NULL;
             for (int64_t c = 0; c < 5 * C; c++) wx[c * LANES + l] = live ? wx_k[c] : 0.0;
             for (int64_t s = 0; s < S; s++) {
