@@ -133,6 +133,30 @@ def test_credible_set_is_the_smallest_set_holding_the_level(level):
         assert sorted(expected) == mask[n].nonzero()[:, 0].tolist()
 
 
+@pytest.mark.parametrize("level", [0.5, 0.9, 0.99, 1.0])
+def test_credible_order_from_the_heaviest_points_is_the_whole_sorts(level):
+    """The head (topk) path: the same set, in the same order, as the stable sort of whole rows, for rows whose
+    set fits in the head, rows whose set does not, and ties at the head's edge (in and out of the set)."""
+    K = 60
+    posterior = random_posteriors(200, K, seed=4)
+    peaked = torch.softmax(torch.randn(60, K, generator=torch.Generator().manual_seed(5), dtype=torch.float64) * 8, -1)
+    edge = torch.zeros(6, K, dtype=torch.float64)
+    edge[0, [50, 3, 40, 7, 20]] = 0.2  # five equal weights: which points join decides the order
+    edge[1, :] = 1.0 / K  # the prior: every point, all tied
+    edge[2, [9, 30]] = 0.4
+    edge[2, [31, 8, 2]] = 0.2 / 3  # the set's lightest weight tied with points past a small head
+    edge[3, 17] = 1.0  # one point
+    edge[4, [1, 2, 3, 4]] = 0.25
+    edge[5, 10:20] = 0.1  # ten points tied
+    posterior = torch.cat([posterior, peaked, edge])
+    reference, ref_size = credible_order(posterior, level, head=K)  # the whole sort of every row
+    for head in (1, 4, 16, 32):
+        order, size = credible_order(posterior, level, head=head)
+        assert torch.equal(size, ref_size)
+        for n in range(len(posterior)):
+            assert order[n, :size[n]].tolist() == reference[n, :size[n]].tolist()
+
+
 def test_credible_set_boundary_cases():
     w = torch.tensor([[0.5, 0.25, 0.25, 0.0]], dtype=torch.float64)
     assert credible_set(w, 0.75).tolist() == [[True, True, False, False]]  # reaching the level exactly is enough

@@ -8,7 +8,9 @@ trained network), so the cost is close to linear in episodes. The baseline is th
 dense G propagation (:meth:`~rp_torchrl.game.mdp.FactoredMDP.episode_totals_reference`) of every table
 that changed, without canonical tables. The network is untrained unless ``RP_TORCHRL_BENCH_CHECKPOINT``
 names a checkpoint of ``train.py algo=adaptdqn``: an untrained network's table hardly depends on theta,
-so its figure is a best case; a trained network's is the one to quote.
+so its figure is a best case; a trained network's first episodes change its table more than the later ones,
+so scaled by episodes its figure errs high. The figure therefore carries no target: the 600 s target is
+judged on the whole test phase of a trained network, in the sweep (``--only sweep``).
 """
 
 from __future__ import annotations
@@ -81,8 +83,10 @@ def figures(ctx: BenchContext) -> list[Figure]:
     return [
         Figure(section=SECTION, name=f"AdaptDQN exact test phase, every episode scored ({N} partners x {EPISODES})",
                value=per_episode * EPISODES, unit="s", baseline_name="former scoring (dense G of every changed table)",
-               baseline=ref_per_episode * EPISODES, target=600.0,
+               baseline=ref_per_episode * EPISODES,
                note=f"{which}; MCE-IRL estimates; measured on {episodes} episodes (the reference on {rows} "
-                    f"partners), scaled by episodes (and partners); largest difference {gap:.1e}",
+                    f"partners), scaled by episodes (and partners); largest difference {gap:.1e}; no target here: "
+                    f"the first episodes of an untrained network err low and of a trained one high, so the 600 s "
+                    f"target is judged on the whole test phase of a trained network, the sweep's (--only sweep)",
                extra={"episodes_measured": episodes, "reference_rows": rows, "max_abs_difference": gap}),
     ]

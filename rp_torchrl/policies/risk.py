@@ -47,6 +47,8 @@ RULES = ("risk", "minimax")
 POLICY_UPDATES = ("episode", "step")
 # elements of one (rows, credible points, candidates) block in the minimax score: ~32 MB of float64
 MINIMAX_BLOCK = 1 << 22
+# credible_order: the heaviest points of each row found first; a concentrated posterior's set fits in them
+CREDIBLE_HEAD = 32
 DEFAULT_GRID_STEP = 0.1  # BayesInference's default grid, Theta_0.1
 
 
@@ -94,27 +96,56 @@ def expected_regret(posterior: torch.Tensor, regret: torch.Tensor) -> torch.Tens
     return posterior.to(regret.dtype) @ regret
 
 
-def credible_order(posterior: torch.Tensor, level: float) -> tuple[torch.Tensor, torch.Tensor]:
+def credible_order(posterior: torch.Tensor, level: float, *, head: int = CREDIBLE_HEAD
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """The credible set of each row as ``(order, size)``: the set is ``order[n, :size[n]]``.
 
-    ``order`` (N, K) lists the grid points by weight, descending, equal weights by lower index;
-    ``size`` (N,) is the least m with ``sum of the first m weights >= level`` — the smallest set
-    of grid points holding at least ``level`` of the mass. Where round-off keeps the running
-    total of normalised weights just below a level of 1, the set is every point of positive weight.
+    ``order`` (N, W), ``W >= size.max()``, lists the set's grid points by weight, descending, equal
+    weights by lower index (past a row's set its entries are grid indices of no meaning); ``size`` (N,) is
+    the least m with ``sum of the first m weights >= level`` — the smallest set of grid points holding at
+    least ``level`` of the mass. Where round-off keeps the running total of normalised weights just below
+    a level of 1, the set is every point of positive weight.
+
+    A concentrated posterior's set is a few points, so the ``head`` heaviest of each row are found first
+    (``topk``) and only they are ordered; a row whose set does not fit in its head, or whose set's lightest
+    weight ties with the head's lightest (a point outside the head could hold the same weight at a lower
+    index), is sorted whole. Either way the set is the whole sort's.
     """
     level = check_level(level)
-    weights, order = torch.sort(posterior, dim=-1, descending=True, stable=True)
-    cumulative = weights.cumsum(-1)
-    size = (cumulative < level).sum(-1) + 1
-    size = torch.minimum(size, (posterior > 0).sum(-1).clamp_min(1))
-    return order, size
+    N, K = posterior.shape
+    positive = (posterior > 0).sum(-1).clamp_min(1)
+    if K <= head:
+        weights, order = torch.sort(posterior, dim=-1, descending=True, stable=True)
+        return order, _set_size(weights, level, positive)
+    idx = posterior.topk(head, dim=-1).indices.sort(-1).values  # the head, by grid index ...
+    weights, by_weight = posterior.gather(-1, idx).sort(dim=-1, descending=True, stable=True)  # ... then by weight
+    order = idx.gather(-1, by_weight)
+    size = _set_size(weights, level, positive)
+    lightest = weights.gather(-1, (size - 1).clamp(max=head - 1)[:, None])[:, 0]
+    whole = ((size > head) | (lightest <= weights[:, -1])).nonzero()[:, 0]
+    if not len(whole):
+        return order, size
+    full_weights, full_order = torch.sort(posterior[whole], dim=-1, descending=True, stable=True)
+    out = order[:, :1].repeat(1, K)  # (N, K): the head, then the row's heaviest point as padding
+    out[:, :head] = order
+    out[whole] = full_order
+    size[whole] = _set_size(full_weights, level, positive[whole])
+    return out, size
+
+
+def _set_size(weights: torch.Tensor, level: float, positive: torch.Tensor) -> torch.Tensor:
+    """The least m with ``sum of the first m of weights (sorted, descending) >= level``, at most the row's
+    count of positive weights, (N,)."""
+    return torch.minimum((weights.cumsum(-1) < level).sum(-1) + 1, positive)
 
 
 def credible_set(posterior: torch.Tensor, level: float) -> torch.Tensor:
     """The credible set of each row (see :func:`credible_order`) as a mask (N, K)."""
     order, size = credible_order(posterior, level)
-    in_set = torch.arange(posterior.shape[-1], device=posterior.device) < size[:, None]
-    return torch.zeros_like(in_set).scatter(-1, order, in_set)
+    rows, ranks = (torch.arange(order.shape[-1], device=posterior.device) < size[:, None]).nonzero(as_tuple=True)
+    mask = torch.zeros(posterior.shape, dtype=torch.bool, device=posterior.device)
+    mask[rows, order[rows, ranks]] = True
+    return mask
 
 
 def credible_worst_regret(posterior: torch.Tensor, regret: torch.Tensor, level: float, *,
