@@ -22,9 +22,11 @@ def stream_seed(seed: int, key: int) -> int:
     return int.from_bytes(digest[:8], "little") & (2**63 - 1)
 
 
-def stream_generators(seed: int, keys, device=None) -> list[torch.Generator]:
-    """One generator per key, seeded by :func:`stream_seed`."""
-    return [torch.Generator(device=device).manual_seed(stream_seed(seed, int(key))) for key in keys]
+def stream_generators(seed: int, keys) -> list[torch.Generator]:
+    """One CPU generator per key, seeded by :func:`stream_seed`. CPU whatever the run's device: a CPU
+    generator's draws depend only on their order, a CUDA one's also on how many are asked for at once
+    (so on the shard and the draw size); draws for another device are copied there."""
+    return [torch.Generator().manual_seed(stream_seed(seed, int(key))) for key in keys]
 
 
 def fill_from_streams(generators: list[torch.Generator], out: torch.Tensor) -> torch.Tensor:

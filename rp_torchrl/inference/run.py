@@ -95,9 +95,7 @@ def streamed_episodes(sampler: PartnerSampler, type_idx: torch.Tensor, *, type_k
     if type_idx.shape[0] != K * R:
         raise ValueError(f"streamed_episodes needs {R} rows per type for {K} types; got {type_idx.shape[0]} rows")
     device = type_idx.device
-    # the streams draw on the CPU whatever the device: a CUDA generator's draws depend on how many are asked
-    # for at once (so on the shard and the draw size), a CPU one's only on their order
-    generators = stream_generators(seed, type_keys.tolist())
+    generators = stream_generators(seed, type_keys.tolist())  # CPU streams; the uniforms are copied to device
     dtype = torch.uint8 if sampler.spec.num_cells <= 256 else torch.long
 
     def draw(e: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
